@@ -17,7 +17,7 @@ from jfusion.calib import (
     laser_camera_closed_form,
     synthetic_laser_camera,
 )
-from jfusion.errors import DegenerateError
+from jfusion.errors import DegenerateError, InputError
 
 BOARD = Board("chessboard", 8, 6, 0.09)
 OUTLINE = BOARD.outline(0.06 + 0.09)
@@ -97,5 +97,113 @@ def test_all_vertical_boards_are_degenerate(sim):
     pts = np.zeros((6, 10, 3))
     pts[:, :, 0] = 1.5
     pts[:, :, 1] = np.linspace(-0.2, 0.2, 10)
-    with pytest.raises(DegenerateError, match="directions"):
+    with pytest.raises(DegenerateError, match="directions.*planar"):
         calibrate_laser_camera(T, pts, board_outline=OUTLINE, on_board=np.ones((6, 10), bool))
+
+
+# ----------------------------------------------------------------------------------------------
+# planar mode: vertical boards, horizontal scan plane
+
+
+def _vertical_board_rig(seed, n_views=8, sigma=0.01):
+    """Vertical boards (normals ⟂ the vertical u) seen by a camera pitched 4° and rolled 1.5°
+    against the vertical, and cut by a horizontal scan (yaw 2°, laser 6 cm behind, 2 cm left,
+    12 cm above the camera); ranges with σ noise, board poses off by ~0.05° / 1 mm."""
+    from jfusion.calib import level_frame
+
+    R_tilt = np.asarray(jaxlie.SO3.from_rpy_radians(np.radians(1.5), np.radians(4.0), 0.0).as_matrix())
+    up = R_tilt @ np.array([0.0, -1.0, 0.0])
+    R0 = level_frame(up)
+    yaw, x, y, z0 = np.radians(2.0), -0.06, 0.02, 0.12
+    c, s = np.cos(yaw), np.sin(yaw)
+    R_cl = R0 @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    t_cl = R0 @ np.array([x, y, z0])
+    rng = np.random.default_rng(seed)
+    phi = np.linspace(-0.7, 0.7, n_views) + 0.05 * rng.standard_normal(n_views)
+    dist = rng.uniform(0.7, 1.4, n_views)
+    lateral = rng.uniform(-0.1, 0.1, n_views)
+    lo, hi = OUTLINE.min(axis=0), OUTLINE.max(axis=0)
+    centre_b = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0.0])
+    Rs, ts = [], []
+    for p, dd, sh in zip(phi, dist, lateral):
+        zb = np.array([np.cos(p), np.sin(p), 0.0])  # level frame: normal away from the camera
+        xb = np.array([np.sin(p), -np.cos(p), 0.0])
+        Rb = R0 @ np.stack([xb, np.cross(zb, xb), zb], axis=1)  # board Y points down
+        centre = R0 @ (dd * zb - sh * xb + np.array([0.0, 0.0, z0 + 0.05]))
+        Rs.append(Rb)
+        ts.append(centre - Rb @ centre_b)
+    Rs, ts = np.stack(Rs), np.stack(ts)
+    T_true = jaxlie.SE3.from_rotation_and_translation(jaxlie.SO3.from_matrix(jnp.asarray(Rs)), jnp.asarray(ts))
+    # scan: beams over 270°, exact hits on the board rectangle, else a far curved background
+    ang = np.radians(np.arange(-135.0, 135.0, 0.5))
+    dirs = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=1)
+    r = 3.0 + 0.5 * np.sin(3 * ang)[None].repeat(n_views, 0)
+    on = np.zeros(r.shape, bool)
+    for v in range(n_views):
+        n = Rs[v][:, 2]
+        lam = (n @ ts[v] - n @ t_cl) / (dirs @ R_cl.T @ n)
+        local = (lam[:, None] * dirs @ R_cl.T + t_cl - ts[v]) @ Rs[v][:, :2]
+        inside = (lam > 0) & np.all((local >= lo) & (local <= hi), axis=1)
+        r[v] = np.where(inside, lam, r[v])
+        on[v] = inside
+    r = r + sigma * rng.standard_normal(r.shape)
+    pts = r[..., None] * dirs
+    dT = jaxlie.SE3.exp(jnp.asarray(np.concatenate([1e-3 * rng.standard_normal((n_views, 3)), np.radians(0.05) * rng.standard_normal((n_views, 3))], axis=1)))
+    T_cl = jaxlie.SE3.from_rotation_and_translation(jaxlie.SO3.from_matrix(jnp.asarray(R_cl)), jnp.asarray(t_cl))
+    return dict(T_board=T_true @ dT, T_board_true=T_true, points=pts, on=on, truth=(yaw, x, y, z0), T_camera_laser=T_cl, up=up)
+
+
+@pytest.fixture(scope="module")
+def vertical_rig():
+    return _vertical_board_rig(3)
+
+
+def test_planar_mode_recovers_yaw_and_horizontal_translation(vertical_rig):
+    T, pts, on, up, T_true = (vertical_rig[k] for k in ("T_board", "points", "on", "up", "T_camera_laser"))
+    yaw, x, y, z0 = vertical_rig["truth"]
+    res = calibrate_laser_camera(T, pts, board_outline=OUTLINE, mode="planar", vertical_offset=z0)
+    assert res.mode == "planar" and res.parameter_names == ("yaw", "x", "y") and res.rejected == ()
+    # automatic selection finds the board returns
+    sel = np.asarray(res.on_board)
+    assert (sel & ~on).sum() == 0 and (~sel & on).sum() <= 0.05 * on.sum()
+    err = np.asarray(res.params) - np.array([yaw, x, y])
+    sd = np.asarray(res.stddev)
+    assert np.all(np.abs(err) < 4 * sd), (err, sd)
+    assert abs(np.degrees(err[0])) < 0.2 and np.all(np.abs(err[1:]) < 0.005), err
+    # the vertical from the normals and the full extrinsic
+    laser_z = np.asarray(res.T_camera_laser.rotation().as_matrix())[:, 2]
+    assert np.degrees(np.arccos(min(1.0, float(laser_z @ up)))) < 0.2
+    rot, tr = _errors(res.T_camera_laser, T_true)
+    assert rot < 0.25 and tr < 0.006, (rot, tr)
+    # residual at the simulated range noise (1 cm) plus the board-pose error
+    assert 0.008 < float(res.plane_rms_m) < 0.013
+    fixed = {name: value for name, value, _ in res.fixed}
+    assert fixed == {"roll": 0.0, "pitch": 0.0, "z": z0}
+    assert float(np.asarray(res.T_camera_laser.translation()) @ laser_z) == pytest.approx(z0, abs=1e-9)
+    # "auto" picks the planar mode for this geometry and says so
+    auto = calibrate_laser_camera(T, pts, board_outline=OUTLINE, mode="auto", vertical_offset=z0)
+    assert auto.mode == "planar"
+    np.testing.assert_allclose(np.asarray(auto.params), np.asarray(res.params), atol=1e-9)
+
+
+def test_full_mode_on_vertical_boards_points_to_planar(vertical_rig):
+    T, pts = vertical_rig["T_board"], vertical_rig["points"]
+    with pytest.raises(DegenerateError, match="mode='planar'"):
+        calibrate_laser_camera(T, pts, board_outline=OUTLINE)
+
+
+def test_planar_closed_form_is_exact_without_noise():
+    from jfusion.calib import laser_camera_planar_closed_form, level_frame, vertical_from_normals
+
+    rig = _vertical_board_rig(3, sigma=0.0)
+    n, d = board_planes(rig["T_board_true"])
+    up, tilt = vertical_from_normals(n)
+    assert tilt < 1e-6 and np.degrees(np.arccos(min(1.0, float(up @ rig["up"])))) < 1e-6
+    yaw, x, y, z0 = rig["truth"]
+    q = laser_camera_planar_closed_form(n, d, jnp.asarray(rig["points"]), jnp.asarray(rig["on"]), level_frame(up), z0=z0)
+    np.testing.assert_allclose(np.asarray(q), [yaw, x, y], atol=1e-9)
+
+
+def test_planar_mode_rejects_tilted_boards(sim, poses):
+    with pytest.raises(InputError, match="not all vertical"):
+        calibrate_laser_camera(poses[0], sim.laser_points, sim.laser_valid, board_outline=OUTLINE, mode="planar")

@@ -17,6 +17,9 @@ examples:
   jfusion calibrate laser-camera --images img/ --scans scans/ --camera cam.yaml --board 11x8 \\
       --square 0.019 --out rig.yaml --json report.json
   jfusion calibrate laser-camera --sim --out rig.yaml --json report.json
+  jfusion calibrate laser-camera --images img/ --scans lasers/ --camera cam.yaml --board 11x8 \\
+      --square 0.019 --margin 0.15 --planar --out rig.yaml --json report.json
+      vertical boards and a horizontal scan: yaw and horizontal translation only
 
 COLSxROWS counts inner corners (chessboard) or circles (circle grids), as in OpenCV. IMAGES is a
 folder or a glob. Views where the target (or, for laser-camera, the board in the scan) is not found
@@ -57,6 +60,22 @@ def register(subparsers) -> None:
     q.add_argument("--camera", help="camera calibration file (OpenCV/ROS YAML or OCamCalib)")
     q.add_argument("--margin", type=float, default=None, help="board border beyond the outer corners (m; default one square)")
     q.add_argument("--laser-height", type=float, default=0.3, help="scan-plane height above the floor written to rig.yaml (m; not estimated here)")
+    q.add_argument(
+        "--mode",
+        choices=("full", "planar", "auto"),
+        default="full",
+        help="full: 6-DoF extrinsic (boards tilted about different axes); planar: vertical boards and a horizontal "
+        "scan plane, yaw and horizontal translation only; auto: planar when the boards leave the full problem "
+        "degenerate (default full)",
+    )
+    q.add_argument("--planar", dest="mode", action="store_const", const="planar", help="same as --mode planar")
+    q.add_argument(
+        "--vertical-offset",
+        type=float,
+        default=0.0,
+        help="planar mode: height of the laser origin above the camera centre along the vertical (m), "
+        "unobservable with vertical boards and taken as given (default 0)",
+    )
     q.set_defaults(func=_run_laser_camera)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
@@ -230,10 +249,13 @@ def _run_laser_camera(args) -> int:
         valid = np.zeros((keep.size, B), bool)
         for j, c in enumerate(clouds):
             pts[j, : c.shape[0]] = c[:, :3]
-            valid[j, : c.shape[0]] = np.all(np.isfinite(c[:, :3]), axis=1)
+            # beams without a return are NaN or written at the origin
+            valid[j, : c.shape[0]] = np.all(np.isfinite(c[:, :3]), axis=1) & (np.linalg.norm(c[:, :2], axis=1) > 0)
         names = [os.path.basename(str(imgs[i])) for i in keep]
-    res = calibrate_laser_camera(T, pts, valid, board_outline=board.outline(margin), names=names, min_views=3 if not args.sim else 5)
-    names_cov = ("rx", "ry", "rz", "tx", "ty", "tz")
+    res = calibrate_laser_camera(
+        T, pts, valid, board_outline=board.outline(margin), names=names, min_views=3 if not args.sim else 5, mode=args.mode, vertical_offset=args.vertical_offset
+    )
+    names_cov = res.parameter_names
     rig = Rig(res.T_camera_laser, args.laser_height)
     write_rig(args.out, RigCalibration(rig=rig, covariance=_cov(res.covariance, names_cov)))
     used = np.asarray(res.views_used)
@@ -242,7 +264,10 @@ def _run_laser_camera(args) -> int:
         views_used=[n for n, u in zip(names, used) if u],
         views_rejected=[{"name": n, "reason": r} for n, r in rejected + list(res.rejected)],
         per_view=[{"name": n, "plane_rms_m": (None if not math.isfinite(float(e)) else float(e)), "points": int(c)} for n, e, c in zip(names, np.asarray(res.view_rms_m), np.asarray(res.on_board).sum(axis=1))],
+        mode=res.mode,
+        parameters=dict(zip(names_cov, np.asarray(res.params).tolist())),
         covariance=_cov_json(res.covariance, names_cov),
+        fixed=[{"name": n, "value": v, "reason": why} for n, v, why in res.fixed],
         T_camera_laser=np.asarray(res.T_camera_laser.as_matrix()).tolist(),
         iterations=int(res.num_steps),
         converged=bool(res.converged),

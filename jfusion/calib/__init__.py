@@ -15,12 +15,17 @@ from ._covariance import (
     schur_covariance as schur_covariance,
 )
 from ._laser_camera import (
+    FULL_PARAMS as FULL_PARAMS,
+    PLANAR_PARAMS as PLANAR_PARAMS,
     LaserCameraCalibration as LaserCameraCalibration,
     board_planes as board_planes,
     calibrate_laser_camera as calibrate_laser_camera,
     estimate_board_pose as estimate_board_pose,
     laser_camera_closed_form as laser_camera_closed_form,
+    laser_camera_planar_closed_form as laser_camera_planar_closed_form,
+    level_frame as level_frame,
     select_board_points as select_board_points,
+    vertical_from_normals as vertical_from_normals,
 )
 from ..losses import AbstractLoss as AbstractLoss, CauchyLoss as CauchyLoss, HuberLoss as HuberLoss, SquaredLoss as SquaredLoss
 from ._omni import (
@@ -79,4 +84,5 @@ __all__ = [
     "JOINT_EXTRA_PARAMS", "JointCalibration", "calibrate_joint",
     "SyntheticTargetless", "TargetlessFrames", "TargetlessResult", "extrinsic_error", "photometric_score",
     "refine_extrinsic_targetless", "synthetic_targetless_sequence",
+    "FULL_PARAMS", "PLANAR_PARAMS", "laser_camera_planar_closed_form", "level_frame", "vertical_from_normals",
 ]

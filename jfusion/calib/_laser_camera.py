@@ -17,6 +17,15 @@ and (R, t) = T_camera_laser minimises Σ_ij of its square (Levenberg–Marquardt
   then, alternately, the extrinsic is solved and every view's points re-selected as the run of
   returns within a few σ of the board plane and inside the board's outline. Views where no such
   points are found are rejected with the reason.
+* **Planar mode** (vertical boards, horizontal scan plane): when every board normal is horizontal,
+  n_iᵀ g = 0 for the vertical g, the height of the laser along g and the scan plane's tilt
+  (roll/pitch) are unobservable to first order (n_iᵀ(a × p) = 0 for horizontal a and p). The
+  vertical is then taken as the smallest right singular vector u of the stacked normals (signed to
+  the camera's image-up side, −y), the scan plane is assumed ⟂ u (laser z = u, as in the ACFR
+  tool), and only the SE(2) pose (yaw, x, y) of the laser in the level camera frame
+  R₀ = [f l u] (f: the optical axis made horizontal, l = u × f) is solved:
+  R = R₀ R_z(yaw), t = R₀ (x, y, z₀) with z₀ a given prior. The closed form is linear in
+  (cos yaw, sin yaw, x, y): m_iᵀ(R_z p + t) = d_i − m_i,z z₀ with m_i = R₀ᵀ n_i.
 * **Board poses** from images with a known camera (pinhole or omnidirectional,
   :func:`estimate_board_pose`): a DLT on the back-projected rays (b × H (X, Y, 1) = 0), then LM
   on the reprojection error through the camera model.
@@ -45,9 +54,14 @@ from ..losses import AbstractLoss, apply_loss
 from ._pinhole import rodrigues
 
 __all__ = [
+    "FULL_PARAMS",
+    "PLANAR_PARAMS",
     "LaserCameraCalibration",
     "calibrate_laser_camera",
     "laser_camera_closed_form",
+    "laser_camera_planar_closed_form",
+    "level_frame",
+    "vertical_from_normals",
     "board_planes",
     "estimate_board_pose",
     "select_board_points",
@@ -154,25 +168,102 @@ def laser_camera_closed_form(normals, distances, points, mask) -> jaxlie.SE3:
     return jaxlie.SE3.from_rotation_and_translation(jaxlie.SO3.from_matrix(u @ vt), t)
 
 
+FULL_PARAMS = ("rx", "ry", "rz", "tx", "ty", "tz")
+"""Parameters of the full extrinsic: rotation vector (rad) and translation (m) of T_camera_laser."""
+PLANAR_PARAMS = ("yaw", "x", "y")
+"""Parameters of the planar mode: the laser's SE(2) pose in the level camera frame (rad, m, m)."""
+
+
+def _plane_distances(R, t, n, d, pts, w):
+    """w · (n_iᵀ (R P_L,ij + t) − d_i): (V, B) weighted signed distances to the board planes (m)."""
+    Pc = pts @ R.T + t
+    return (jnp.einsum("vbk,vk->vb", Pc, n) - d[:, None]) * w
+
+
 def _plane_residuals(p, args, loss=None):
     n, d, pts, w = args
-    Pc = pts @ rodrigues(p[:3]).T + p[3:]
-    r = (jnp.einsum("vbk,vk->vb", Pc, n) - d[:, None]) * w
-    return apply_loss(loss, r)
+    return apply_loss(loss, _plane_distances(rodrigues(p[:3]), p[3:], n, d, pts, w))
+
+
+def _planar_pose(q, R0, z0):
+    """R = R₀ R_z(yaw), t = R₀ (x, y, z₀) for q = (yaw, x, y)."""
+    c, s = jnp.cos(q[0]), jnp.sin(q[0])
+    o, z = jnp.ones_like(c), jnp.zeros_like(c)
+    Rz = jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
+    return R0 @ Rz, R0 @ jnp.stack([q[1], q[2], z0 * o])
+
+
+def _planar_residuals(q, args, loss=None):
+    R0, z0, n, d, pts, w = args
+    R, t = _planar_pose(q, R0, z0)
+    return apply_loss(loss, _plane_distances(R, t, n, d, pts, w))
 
 
 @eqx.filter_jit
-def _refine(T0, n, d, pts, w, count, loss):
-    p0 = jnp.concatenate([T0.rotation().log(), T0.translation()])
-    tol = 1e-12 if pts.dtype == jnp.float64 else 1e-7
+def _refine(residuals, p0, args, count, loss):
+    """LM on ``residuals(p, args, loss)``; covariance σ² (JᵀJ)⁻¹ of p at the solution."""
+    tol = 1e-12 if p0.dtype == jnp.float64 else 1e-7
     solver = optx.LevenbergMarquardt(tol, tol, linear_solver=lx.Normal(lx.Cholesky()))
-    fn = lambda p, a: _plane_residuals(p, a, loss)  # noqa: E731
-    sol = optx.least_squares(fn, solver, p0, args=(n, d, pts, w), max_steps=200, throw=False)
+    fn = lambda p, a: residuals(p, a, loss)  # noqa: E731
+    sol = optx.least_squares(fn, solver, p0, args=args, max_steps=200, throw=False)
     p = sol.value
-    r = _plane_residuals(p, (n, d, pts, w))
-    J = jax.jacfwd(lambda q: fn(q, (n, d, pts, w)).reshape(-1))(p)
-    cov = dense_covariance(J, fn(p, (n, d, pts, w)).reshape(-1), count)
-    return p, r, cov, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+    J = jax.jacfwd(lambda q: fn(q, args).reshape(-1))(p)
+    cov = dense_covariance(J, fn(p, args).reshape(-1), count)
+    return p, cov, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+
+
+def vertical_from_normals(normals) -> tuple[np.ndarray, float]:
+    """The direction u ⟂ to all board normals (camera frame), and how far they are from ⟂ u.
+
+    u is the right singular vector of the stacked normals (V, 3) with the smallest singular value,
+    signed towards the camera's image-up side (u_y < 0, OpenCV camera frame).
+
+    Returns:
+        ``(u (3,), tilt_rms_deg)``, tilt_rms_deg = RMS of asin(|n_iᵀ u|) (0 for exactly vertical boards).
+    """
+    n = np.asarray(normals, dtype=np.float64)
+    u = np.linalg.svd(n)[2][-1]
+    u = -u if u[1] > 0 else u
+    tilt = np.degrees(np.arcsin(np.clip(np.abs(n @ u), 0.0, 1.0)))
+    return u, float(np.sqrt(np.mean(tilt**2)))
+
+
+def level_frame(up) -> np.ndarray:
+    """R₀ = [f l u] (camera frame columns): u up, f the camera's optical axis made ⟂ u (forward),
+    l = u × f (left): the ground-plane frame of the planar mode (x forward, y left, z up)."""
+    u = np.asarray(up, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    f = np.array([0.0, 0.0, 1.0]) - u[2] * u
+    if np.linalg.norm(f) < 0.1:
+        raise DegenerateError("laser-camera planar mode: the camera looks along the vertical; no forward direction")
+    f /= np.linalg.norm(f)
+    return np.stack([f, np.cross(u, f), u], axis=1)
+
+
+def laser_camera_planar_closed_form(normals, distances, points, mask, R_camera_level, *, z0: float = 0.0) -> Float[Array, "3"]:
+    """Linear estimate of the planar extrinsic q = (yaw, x, y) (rad, m, m) in the level frame R₀.
+
+    With m_i = R₀ᵀ n_i and laser points (x, y, 0),
+    c (m₁x + m₂y) + s (m₂x − m₁y) + m₁ t_x + m₂ t_y = d_i − m_i,z z₀ is linear in (c, s, t_x, t_y);
+    yaw = atan2(s, c), then (t_x, t_y) are solved again with the yaw fixed.
+
+    Args:
+        normals: (V, 3); distances: (V,); points: (V, B, 3) laser points (z = 0); mask: (V, B)
+            weights; R_camera_level: (3, 3) :func:`level_frame`; z0: laser height along u (m).
+    """
+    m = jnp.asarray(normals) @ jnp.asarray(R_camera_level, jnp.asarray(normals).dtype)
+    a1, a2 = m[:, None, 0], m[:, None, 1]
+    x, y = points[..., 0], points[..., 1]
+    w = mask.astype(m.dtype)
+    rhs = (distances[:, None] - m[:, None, 2] * z0) * w
+    cols = [a1 * x + a2 * y, a2 * x - a1 * y, jnp.broadcast_to(a1, x.shape), jnp.broadcast_to(a2, x.shape)]
+    A = (jnp.stack(cols, axis=-1) * w[..., None]).reshape(-1, 4)
+    sol = jnp.linalg.solve(A.T @ A + 1e-12 * jnp.eye(4, dtype=m.dtype), A.T @ rhs.reshape(-1))
+    yaw = jnp.arctan2(sol[1], sol[0])
+    At = A[:, 2:]
+    bt = rhs.reshape(-1) - A[:, :2] @ jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
+    t = jnp.linalg.solve(At.T @ At + 1e-12 * jnp.eye(2, dtype=m.dtype), At.T @ bt)
+    return jnp.concatenate([yaw[None], t])
 
 
 def _segments(pts2, valid, *, sigma_fn, min_points: int):
@@ -206,19 +297,60 @@ def _segments(pts2, valid, *, sigma_fn, min_points: int):
     return out
 
 
+def _scan_order(pts2, valid) -> np.ndarray:
+    """Beam order of one scan as a permutation (B,): the identity, except for a full 360° scan whose
+    last and first returns are neighbours; that one is rotated to start after its widest gap
+    between consecutive returns (so that no object straddles the ends of the beam order), with any
+    invalid tail (padding) kept at the end."""
+    B = valid.shape[0]
+    idx = np.flatnonzero(valid)
+    if idx.size < 3:
+        return np.arange(B)
+    ang = np.arctan2(pts2[idx, 1], pts2[idx, 0])
+    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    step = float(np.median(wrap(np.diff(ang)) / np.diff(idx)))
+    closing = float(wrap(ang[0] - ang[-1])) / step if step != 0 else -1.0  # beams from the last return to the first
+    if abs(step) * (idx[-1] - idx[0]) < 1.8 * np.pi or not 0 < closing < 4.5:
+        return np.arange(B)
+    nxt = np.roll(idx, -1)
+    start = int(nxt[int(np.argmax(np.linalg.norm(pts2[nxt] - pts2[idx], axis=1)))])
+    body = np.arange(idx[-1] + 1)
+    return np.concatenate([body[start:], body[:start], np.arange(idx[-1] + 1, B)])
+
+
+def _horizontal_axis(R_board, up) -> np.ndarray:
+    """(2,) unit direction, in board (X, Y) coordinates, of the board's horizontal line n × u."""
+    a = R_board.T @ np.cross(R_board[:, 2], up)
+    return a[:2] / max(float(np.linalg.norm(a[:2])), 1e-12)
+
+
 def select_board_points(
-    points, valid, T_camera_board, board_outline, *, T_camera_laser=None, profile: SensorProfile = URG_04LX, min_points: int = 5, max_baseline: float = 0.5, k_sigma: float = 3.0
+    points,
+    valid,
+    T_camera_board,
+    board_outline,
+    *,
+    T_camera_laser=None,
+    up=None,
+    profile: SensorProfile = URG_04LX,
+    min_points: int = 5,
+    max_baseline: float = 0.5,
+    k_sigma: float = 3.0,
 ) -> tuple[np.ndarray, list[str | None]]:
     """Select, per view, the laser returns that lie on the board (host side).
 
-    Without ``T_camera_laser``: the straight scan segment whose length fits the board and whose
-    range best matches the board's distance from the camera (within ``max_baseline``). With it: the
-    returns within ``k_sigma`` σ(r) (plus 1 cm for the board pose) of the board plane and inside the
-    board outline grown by 5 cm, longest contiguous run.
+    Without ``T_camera_laser``: the straight scan segment whose length fits the board (15–115 % of
+    its diagonal; planar mode: 50–115 % of its horizontal width) and whose range best matches the
+    board's distance from the camera (within ``max_baseline``). With it: the returns within ``k_sigma`` σ(r) (plus 1 cm for the board pose) of the board plane and inside the
+    board outline grown by 5 cm, longest contiguous run. A full 360° scan is treated as circular
+    (a run may cross the ends of the beam order).
 
     Args:
         points: (V, B, 3) laser points; valid: (V, B).
         T_camera_board: (V,) board poses; board_outline: (4, 2) board rectangle corners (m).
+        up: (3,) the vertical in the camera frame for the planar mode: the height at which the scan
+            crosses the board is then unknown, so the segment length is compared with the board's
+            horizontal width and the outline is tested along the board's horizontal direction only.
 
     Returns:
         ``(on_board (V, B) bool, reasons)``: reasons[v] is ``None`` for a usable view, else why it was
@@ -237,29 +369,42 @@ def select_board_points(
     on = np.zeros((V, B), bool)
     reasons: list[str | None] = []
     for v in range(V):
+        order = _scan_order(pts[v, :, :2], valid[v])
+        pv, ok_v = pts[v, order], valid[v, order]
+        if up is not None:
+            a = _horizontal_axis(Rb[v], np.asarray(up, dtype=np.float64))
+            s_lo, s_hi = float(np.min(outline @ a)), float(np.max(outline @ a))
         if T_camera_laser is None:
-            segs = _segments(pts[v, :, :2], valid[v], sigma_fn=sig, min_points=min_points)
+            # a vertical board is cut along its whole horizontal width (half of it for a board turned in its plane)
+            size, shortest = (diag, 0.15) if up is None else (s_hi - s_lo, 0.5)
+            segs = _segments(pv[:, :2], ok_v, sigma_fn=sig, min_points=min_points)
             dist_cam = float(np.linalg.norm(Rb[v] @ centre_b + tb[v]))
             best, best_err = None, np.inf
             for s in segs:
-                q = pts[v, s, :2]
+                q = pv[s, :2]
                 length = float(np.linalg.norm(q[-1] - q[0]))
-                if length > 1.15 * diag or length < 0.15 * diag:
+                if length > 1.15 * size or length < shortest * size:
                     continue
                 err = abs(float(np.linalg.norm(q.mean(axis=0))) - dist_cam)
                 if err < best_err and err <= max_baseline:
                     best, best_err = s, err
             if best is None:
-                reasons.append(f"no scan segment of board size within {max_baseline} m of the board's distance")
+                reasons.append(
+                    f"no scan segment of board size within {max_baseline} m of the board's distance "
+                    "(the board outline should cover the surface the scan hits)"
+                )
                 continue
-            on[v, best] = True
+            on[v, order[best]] = True
         else:
             Tb = jaxlie.SE3(np.asarray(T_camera_board.wxyz_xyz)[v])
             T_bl = Tb.inverse() @ T_camera_laser
-            q = np.asarray(T_bl.apply(jnp.asarray(pts[v])))
-            r = np.linalg.norm(pts[v, :, :2], axis=1)
-            ok = valid[v] & (np.abs(q[:, 2]) < k_sigma * sig(r) + 0.01)
-            ok &= np.all((q[:, :2] >= lo - 0.05) & (q[:, :2] <= hi + 0.05), axis=1)
+            q = np.asarray(T_bl.apply(jnp.asarray(pv)))
+            r = np.linalg.norm(pv[:, :2], axis=1)
+            ok = ok_v & (np.abs(q[:, 2]) < k_sigma * sig(r) + 0.01)
+            if up is None:
+                ok &= np.all((q[:, :2] >= lo - 0.05) & (q[:, :2] <= hi + 0.05), axis=1)
+            else:
+                ok &= (q[:, :2] @ a >= s_lo - 0.05) & (q[:, :2] @ a <= s_hi + 0.05)
             # longest contiguous run (beams may skip invalid readings)
             idx = np.flatnonzero(ok)
             if idx.size < min_points:
@@ -270,7 +415,7 @@ def select_board_points(
             if run.size < min_points:
                 reasons.append(f"only {run.size} contiguous laser returns on the board (need {min_points})")
                 continue
-            on[v, run] = True
+            on[v, order[run]] = True
         reasons.append(None)
     return on, reasons
 
@@ -280,28 +425,43 @@ class LaserCameraCalibration(eqx.Module):
 
     Attributes:
         T_camera_laser: the extrinsic, p_camera = T_camera_laser @ p_laser.
-        covariance: (6, 6) covariance of (rotation vector (rad), translation (m)) of the
-            extrinsic, σ² (JᵀJ)⁻¹ at the solution.
+        params: the estimated parameters, named by ``parameter_names``: full mode
+            (rotation vector (rad), translation (m)) of T_camera_laser; planar mode (yaw (rad), x, y
+            (m)) of the laser in the level camera frame (:func:`level_frame`).
+        covariance: (P, P) covariance of ``params``, σ² (JᵀJ)⁻¹ at the solution (P = 6 or 3).
         plane_rms_m: RMS point-to-board-plane distance (m) over the used points.
         view_rms_m: (V,) per-view RMS (NaN for rejected views).
         on_board: (V, B) the laser returns used.
         views_used: (V,) bool.
         num_steps: LM steps; converged: solver status.
+        mode: ``"full"`` or ``"planar"`` (the one solved, also under ``mode="auto"``).
+        parameter_names: names of ``params`` (:data:`FULL_PARAMS` or :data:`PLANAR_PARAMS`).
+        fixed: (name, value, reason) of every parameter not estimated (planar mode: roll and
+            pitch of the scan plane against the vertical, and its height z along the vertical).
+        rejected: (name, reason) of the views not used.
     """
 
     T_camera_laser: jaxlie.SE3
-    covariance: Float[Array, "6 6"]
+    params: Float[Array, " p"]
+    covariance: Float[Array, "p p"]
     plane_rms_m: Float[Array, ""]
     view_rms_m: Float[Array, " v"]
     on_board: Bool[Array, "v b"]
     views_used: Bool[Array, " v"]
     num_steps: Int[Array, ""]
     converged: Bool[Array, ""]
+    mode: str = eqx.field(static=True)
+    parameter_names: tuple = eqx.field(static=True)
+    fixed: tuple = eqx.field(static=True)
     rejected: tuple = eqx.field(static=True, default=())
 
     @property
-    def stddev(self) -> Float[Array, "6"]:
+    def stddev(self) -> Float[Array, " p"]:
+        """1-sigma uncertainty of :attr:`params`."""
         return jnp.sqrt(jnp.diagonal(self.covariance))
+
+
+_MAX_PLANAR_TILT_DEG = 5.0
 
 
 def calibrate_laser_camera(
@@ -317,13 +477,16 @@ def calibrate_laser_camera(
     names=None,
     iterations: int = 3,
     min_views: int = 5,
+    mode: str = "full",
+    vertical_offset: float = 0.0,
 ) -> LaserCameraCalibration:
     """Estimate T_camera_laser from board poses and laser scans of the boards (the plane constraint).
 
     Args:
         T_camera_board: (V,) board poses in the camera frame (e.g. :func:`estimate_board_pose`).
         laser_points: (V, B, 2|3) laser-frame points of each scan (m); laser_valid: (V, B) mask.
-        board_outline: (4, 2) board rectangle (m, board frame), e.g. ``Board.outline(margin)``.
+        board_outline: (4, 2) board rectangle (m, board frame), e.g. ``Board.outline(margin)``;
+            it should cover the surface the scan hits (e.g. a white border around the pattern).
         on_board: (V, B) the returns on the board, when known; by default they are selected
             automatically (:func:`select_board_points`).
         init: an initial extrinsic for the selection (default: closed form from the automatic
@@ -333,14 +496,26 @@ def calibrate_laser_camera(
         names: view names for the rejection report.
         iterations: select–solve rounds.
         min_views: fewest usable views.
+        mode: ``"full"`` (6 DoF), ``"planar"`` (vertical boards and a horizontal scan plane: yaw,
+            x, y only; see the module docstring) or ``"auto"`` (planar exactly when the board
+            normals leave the full problem degenerate and their common perpendicular is within 30°
+            of the camera's −y, i.e. vertical boards seen by an upright camera; ``result.mode``
+            tells which).
+        vertical_offset: planar mode: the height z₀ (m) of the laser origin above the camera
+            centre along the vertical, which the data cannot determine (default 0); reported in
+            ``result.fixed``.
 
     Returns:
         a :class:`LaserCameraCalibration`; ``rejected`` lists (name, reason) of the views not used.
 
     Raises:
-        DegenerateError: fewer than ``min_views`` usable views, or board normals that do not
-            constrain all six degrees of freedom (e.g. every board parallel to one axis).
+        DegenerateError: fewer than ``min_views`` usable views, or (full mode) board normals that do
+            not constrain all six degrees of freedom (e.g. every board vertical: use ``mode="planar"``).
+        InputError: planar mode with boards that are not all vertical (normals more than 5° RMS
+            from one plane).
     """
+    if mode not in ("full", "planar", "auto"):
+        raise InputError(f"mode: expected 'full', 'planar' or 'auto', got {mode!r}")
     pts = np.asarray(check_array(laser_points, "laser_points", shape=(None, None, None)), dtype=np.float64)
     if pts.shape[-1] == 2:
         pts = np.concatenate([pts, np.zeros(pts.shape[:-1] + (1,))], axis=-1)
@@ -355,16 +530,29 @@ def calibrate_laser_camera(
     n, d = board_planes(T_camera_board)
     n, d = jnp.asarray(n, dt), jnp.asarray(d, dt)
     pj = jnp.asarray(pts, dt)
+    z0 = float(vertical_offset)
 
     def usable(reasons):
         return np.array([r is None for r in reasons])
 
+    def vertical(use):
+        u, tilt = vertical_from_normals(np.asarray(n)[use])
+        if tilt > _MAX_PLANAR_TILT_DEG:
+            raise InputError(
+                f"laser-camera planar mode: the board normals are {tilt:.1f}° RMS from one plane, so the boards "
+                "are not all vertical; use mode='full' (tilted boards observe all six degrees of freedom)"
+            )
+        return u, tilt
+
+    up = None
+    if mode == "planar":
+        up = vertical(np.ones(V, bool))[0]
     if on_board is not None:
         sel = np.asarray(check_array(on_board, "on_board", shape=pts.shape[:2], dtype="bool")) & valid
         reasons = [None if sel[v].sum() >= 3 else "fewer than 3 laser returns marked on the board" for v in range(V)]
         rounds = 1
     else:
-        sel, reasons = select_board_points(pts, valid, T_camera_board, board_outline, T_camera_laser=init, profile=profile)
+        sel, reasons = select_board_points(pts, valid, T_camera_board, board_outline, T_camera_laser=init, up=up, profile=profile)
         rounds = max(1, int(iterations))
     T = init
     for it in range(rounds):
@@ -372,31 +560,63 @@ def calibrate_laser_camera(
         if use.sum() < min_views:
             bad = "; ".join(f"{names[v]}: {reasons[v]}" for v in range(V) if reasons[v])
             raise DegenerateError(f"laser-camera: {int(use.sum())} usable views, need {min_views} ({bad})")
-        nn = np.asarray(n)[use]
-        sv = np.linalg.svd(nn - 0.0, compute_uv=False)
-        if sv[-1] < 0.05 * sv[0]:
-            raise DegenerateError(
-                "laser-camera: the board normals span less than three directions (e.g. all boards vertical), "
-                "so part of the extrinsic is unobservable; tilt the board about different axes"
-            )
+        sv = np.linalg.svd(np.asarray(n)[use], compute_uv=False)
+        if mode != "planar" and sv[-1] < 0.05 * sv[0]:
+            if mode == "full":
+                raise DegenerateError(
+                    "laser-camera: the board normals span less than three directions (e.g. all boards vertical), "
+                    "so part of the extrinsic is unobservable; tilt the board about different axes, or, for vertical "
+                    "boards and a horizontal scan plane, use the planar mode (mode='planar', CLI --planar): yaw and "
+                    "horizontal translation only"
+                )
+            u_auto = vertical_from_normals(np.asarray(n)[use])[0]
+            if -u_auto[1] < np.cos(np.radians(30.0)):
+                raise DegenerateError(
+                    "laser-camera: the board normals span less than three directions, and their common "
+                    f"perpendicular {np.round(u_auto, 3).tolist()} is not the vertical of an upright camera, so the "
+                    "planar mode does not apply either; tilt the board about different axes"
+                )
+            mode = "planar"
         # weights 1/σ(r): the range noise grows with range (maximum likelihood under the profile's model)
         rng = np.linalg.norm(pts[..., :2], axis=-1)
         w = jnp.asarray((sel & use[:, None]) / np.maximum(np.asarray(profile.noise_std(rng)), 1e-3), dt)
-        if it == 0 and init is None:
-            T = laser_camera_closed_form(n, d, pj, w)
-        p, r, cov, steps, conv = _refine(T, n, d, pj, w, jnp.asarray(int((sel & use[:, None]).sum())), loss)
-        T = jaxlie.SE3.from_rotation_and_translation(jaxlie.SO3.exp(p[:3]), p[3:])
+        count = jnp.asarray(int((sel & use[:, None]).sum()))
+        if mode == "planar":
+            up, tilt = vertical(use)
+            R0 = jnp.asarray(level_frame(up), dt)
+            if T is None:
+                q = laser_camera_planar_closed_form(n, d, pj, w, R0, z0=z0)
+            else:
+                Rl = R0.T @ T.rotation().as_matrix()
+                q = jnp.concatenate([jnp.arctan2(Rl[1, 0], Rl[0, 0])[None], (R0.T @ T.translation())[:2]])
+            args = (R0, jnp.asarray(z0, dt), n, d, pj, w)
+            p, cov, steps, conv = _refine(_planar_residuals, q, args, count, loss)
+            R, t = _planar_pose(p, R0, jnp.asarray(z0, dt))
+            T = jaxlie.SE3.from_rotation_and_translation(jaxlie.SO3.from_matrix(R), t)
+        else:
+            if it == 0 and init is None:
+                T = laser_camera_closed_form(n, d, pj, w)
+            p0 = jnp.concatenate([T.rotation().log(), T.translation()])
+            p, cov, steps, conv = _refine(_plane_residuals, p0, (n, d, pj, w), count, loss)
+            T = jaxlie.SE3.from_rotation_and_translation(jaxlie.SO3.exp(p[:3]), p[3:])
         if on_board is None and it < rounds - 1:
-            sel, reasons = select_board_points(pts, valid, T_camera_board, board_outline, T_camera_laser=T, profile=profile)
+            sel, reasons = select_board_points(pts, valid, T_camera_board, board_outline, T_camera_laser=T, up=up, profile=profile)
     use = usable(reasons)
     w = np.asarray(sel & use[:, None])
-    r = np.asarray(_plane_residuals(p, (n, d, pj, jnp.asarray(w, dt))))
+    R, t = T.rotation().as_matrix(), T.translation()
+    r = np.asarray(_plane_distances(R, t, n, d, pj, jnp.asarray(w, dt)))
     cnt = w.sum(axis=1)
     view_rms = np.where(cnt > 0, np.sqrt((r**2 * w).sum(axis=1) / np.maximum(cnt, 1)), np.nan)
     rms = float(np.sqrt((r**2 * w).sum() / max(w.sum(), 1)))
     rejected = tuple((names[v], reasons[v]) for v in range(V) if reasons[v])
+    if mode == "planar":
+        why = f"scan plane taken ⟂ to the vertical of the board normals (they are {tilt:.2f}° RMS from horizontal); unobservable"
+        fixed = (("roll", 0.0, why), ("pitch", 0.0, why), ("z", z0, "height along the vertical: unobservable with vertical boards; from vertical_offset"))
+    else:
+        fixed = ()
     return LaserCameraCalibration(
         T_camera_laser=T,
+        params=p,
         covariance=cov,
         plane_rms_m=jnp.asarray(rms, dt),
         view_rms_m=jnp.asarray(view_rms, dt),
@@ -404,5 +624,8 @@ def calibrate_laser_camera(
         views_used=jnp.asarray(use),
         num_steps=steps,
         converged=conv,
+        mode=mode,
+        parameter_names=PLANAR_PARAMS if mode == "planar" else FULL_PARAMS,
+        fixed=fixed,
         rejected=rejected,
     )
