@@ -171,6 +171,56 @@ def test_vmap_matches_loop_and_float32(small_pair):
         assert t_err < 5e-3 and r_err < 0.1, (t_err, r_err)
 
 
+@pytest.mark.slow  # two gradient compiles: ~40 s of CPU
+def test_vmap_gradients_match_per_pair(small_pair):
+    """Under vmap the ICP loop runs pair after pair (sequential batching rule); the derivative of
+    the batched result must still be each pair's own derivative."""
+    pairs = [small_pair, corridor_pair(1500, slide=0.2, end_wall=True, seed=8)]
+    args = [jnp.stack(x) for x in zip(*[_args(p) for p in pairs])]
+    inits = jax.tree.map(lambda *x: jnp.stack(x), *[_init(p["T"], dx=(0.01, 0.0, 0.0)) for p in pairs])
+    ut = jnp.asarray(np.random.default_rng(2).standard_normal(args[2].shape))
+
+    def f(s, src, sc, tgt, tc, T0, u):
+        res = color_icp(src, sc, tgt + s * u, tc, init=T0, config=GRAD_CFG)
+        return jnp.sum(res.T.log()) + res.rmse
+
+    g = jax.jit(jax.vmap(jax.grad(f), in_axes=(None, 0, 0, 0, 0, 0, 0)))(0.0, *args, inits, ut)
+    one = jax.jit(jax.grad(f))
+    want = [one(0.0, *[x[i] for x in args], jax.tree.map(lambda x: x[i], inits), ut[i]) for i in range(2)]
+    assert np.all(np.abs(np.asarray(want)) > 1e-3), want
+    np.testing.assert_allclose(np.asarray(g), np.asarray(want), rtol=1e-9)
+
+
+def test_moment_matrix_is_the_cost():
+    """zᵀ M z of the per-point quadratics is the pose step's cost (point-to-plane mix, point-to-point,
+    colour rows) at a random pose, and the 6 × 6 information is Σ Jᵀ P J with J = ∂(exp(δ) a)/∂δ."""
+    from jfusion.registration._color_icp import _information, _moment_matrix, _quadratics, _z
+
+    rng = np.random.default_rng(3)
+    n = 40
+    a, b = jnp.asarray(rng.standard_normal((n, 3))), jnp.asarray(rng.standard_normal((n, 3)))
+    nrm = jnp.asarray(rng.standard_normal((n, 3)))
+    nrm = nrm / jnp.linalg.norm(nrm, axis=-1, keepdims=True)
+    w, o = jnp.asarray(rng.random(n)), jnp.asarray(rng.standard_normal((n, 3)))
+    g = jnp.asarray(rng.standard_normal((n, 3, 3)))
+    wc = w[:, None] * jnp.asarray([0.1, 1.0, 1.0])[None]
+    delta = jnp.asarray(rng.standard_normal(6)) * 0.3
+    y = jnp.asarray(SE3.exp(delta) @ a)
+    e = y - b
+    for cfg in (CFG, ColorICPConfig(point_to_plane=False)):
+        beta = cfg.tangential_weight if cfg.point_to_plane else 1.0
+        geo = jnp.sum(w * ((1 - beta) * jnp.sum(nrm * e, -1) ** 2 + beta * jnp.sum(e * e, -1)))
+        col = jnp.sum(wc * (jnp.einsum("nci,ni->nc", g, y) + o) ** 2)
+        P, v, q = _quadratics(b, nrm, w, cfg, colour=(g, o, wc))
+        cost = _z(delta) @ _moment_matrix(a, P, v, q) @ _z(delta)
+        np.testing.assert_allclose(float(cost), float(geo + col), rtol=1e-12)
+        P = _quadratics(b, nrm, w, cfg)[0]
+        Pm = jnp.asarray([[P[m] for m in row] for row in ((0, 1, 2), (1, 3, 4), (2, 4, 5))])  # (3, 3, n)
+        J = jax.vmap(jax.jacfwd(lambda d, p: SE3.exp(d) @ p), in_axes=(None, 0))(jnp.zeros(6), a)
+        np.testing.assert_allclose(np.asarray(_information(a, P)), np.asarray(jnp.einsum("nki,kln,nlj->ij", J, Pm, J)),
+                                   atol=1e-12)
+
+
 def test_point_to_point(closed_pair):
     """Pure point-to-point (the paper's residual): pairs of independent samples ~9 cm apart, so a
     few mm instead of the hybrid's sub-mm."""

@@ -14,7 +14,8 @@ nearest neighbours included. Open3D's time is ``estimate_normals`` (target, hybr
 30 neighbours, which colored ICP needs) plus ``registration_colored_icp`` (same 0.1 m
 correspondence distance, up to 50 iterations). ``error``: jfusion's final translation error (mm);
 Open3D's error is in the notes. The batch row registers 16 pairs of 10k points in one vmapped call
-against a loop of Open3D.
+(inside, the ICP loop runs pair after pair: ``color_icp``'s sequential batching rule) against a
+loop of Open3D.
 """
 
 from __future__ import annotations
@@ -176,8 +177,10 @@ def run(*, quick: bool) -> list[Row]:
     err = float(np.median([_terr(Tm[i], p["T"]) for i, p in enumerate(pairs)]))
     ref_ms, notes = None, "Open3D not importable"
     if have_o3d:
-        outs = [open3d_colored_icp(p, T0) for p, T0 in zip(pairs, T0s)]
-        ref_ms = float(sum(o[1] for o in outs)) * 1e3 / B
+        # the median of 3 loops, like jfusion's 3 repeats (one loop swung up to 3.5x between runs on a shared machine)
+        loops = [[open3d_colored_icp(p, T0) for p, T0 in zip(pairs, T0s)] for _ in range(3)]
+        outs = loops[0]
+        ref_ms = float(np.median([sum(o[1] for o in loop) for loop in loops])) * 1e3 / B
         notes = f"Open3D median error {np.median([_terr(o[0], p['T']) for o, p in zip(outs, pairs)]):.2f} mm"
     rows.append(Row(name="colour ICP batched (vmap) vs Open3D loop", size=f"{B} pairs x {n} points", jfusion_ms=ms,
                     reference="Open3D normals + colored ICP, loop", reference_ms=ref_ms, error=err,

@@ -21,11 +21,14 @@ One iteration at the pose T (``T_target_source``), for every valid source point 
    across surfaces, while the colour-ranked pairs still pull along them), n_i the target's normal
    near x_i (closed-form smallest principal axis of its K candidates), c the pairs' centroid,
    Δ = exp(δ) ∈ SE(3), δ ∈ R⁶ the jaxlie tangent (translation, rotation). The cost is exactly
-   zᵀ M z with z = (vec R_Δ, t_Δ, 1) and the 13 × 13 moment matrix M = Σ w φ φᵀ, so optimistix
-   Gauss–Newton minimises the 13-vector residual Lᵀ z(δ), L Lᵀ = M: independent of the number of
-   points. Then T ← (c) Δ (−c) T. With ``color_gradient_weight`` γ > 0 the cost gains
+   zᵀ M z with z = (vec R_Δ, t_Δ, 1) and a 13 × 13 moment matrix M, so optimistix Gauss–Newton
+   minimises the 13-vector residual Lᵀ z(δ), L Lᵀ = M: independent of the number of points. Each
+   pair's cost is a quadratic yᵀ P y + 2 vᵀ y + s in its moved, centred point y = Δ(x − c), with
+   b = q − c: P = w[(1 − β) n nᵀ + β I], v = −P b, s = bᵀ P b; so M is one (10 × n)(n × 10)
+   product of the coefficients (P, v, s) with the monomials (a_j a_l, a_j, 1) of a = x − c.
+   Then T ← (c) Δ (−c) T. With ``color_gradient_weight`` γ > 0 the cost gains
    γ Σ_ch λ_ch (c̄_ch + g_chᵀ(x − μ) − c_ch(p))² (colour gradient g fitted on the target's tangent
-   plane over the candidates, Park et al. 2017), linear in x, so it joins M the same way.
+   plane over the candidates, Park et al. 2017), linear in x, so it adds to P, v and s.
 
 Weights w = ρ′(‖e‖²/σ̂²) of the robust ``loss`` (in units of the inlier σ̂, the RMS of the current
 pairs' distances). Iteration stops when the step is below the tolerances.
@@ -41,10 +44,12 @@ Closest points within that distance of the list's centre are exactly the Euclide
 points. Both clouds are first put in a spatially coherent order (points grouped by cells of side
 ``max_distance``; sums over pairs do not depend on the order) and the tree uses sliding-midpoint
 splits (``balanced_tree=False``): measured at 200k points, a K = 8 query 2× faster than on the
-random order with a median-split tree. Under ``vmap`` a pair whose loop has finished sends no
-queries while the others still rebuild. (An in-jit sorted grid with a fixed neighbour window
-was not built: it would need 27 cells × window candidates per point per build, several times
-the K = 8 list's gathers.)
+random order with a median-split tree. Under ``vmap`` the loop runs pair after pair
+(``jax.custom_batching.sequential_vmap``, a ``lax.map``; the final differentiable solve is
+vmapped as usual): a vmapped loop ran every pair in lockstep until the slowest had finished, on
+batched gathers, and took 1.5–2× longer per pair (8 pairs × 10k points). (An in-jit sorted
+grid with a fixed neighbour window was not built: it would need 27 cells × window candidates per
+point per build, several times the K = 8 list's gathers.)
 
 **Differentiability**: after the loop, the pairs and weights are frozen (``stop_gradient``) and one
 optimistix Gauss–Newton solve on the full per-pair residuals, started at the loop's pose, gives the
@@ -271,43 +276,88 @@ def _z(delta):
     return jnp.concatenate([D.rotation().as_matrix().reshape(-1), D.translation(), jnp.ones((1,), delta.dtype)])
 
 
-def _moments_point(a, b, w):
-    """M (13 × 13) of Σ w ‖R a + t − b‖² in z = (vec R row-major, t, 1), and the 6 × 6 information."""
-    dt = a.dtype
-    sw = jnp.sum(w)
-    sa = jnp.sum(w[:, None] * a, 0)
-    sb = jnp.sum(w[:, None] * b, 0)
-    saa = (a * w[:, None]).T @ a
-    sab = (a * w[:, None]).T @ b
-    sbb = jnp.sum(w * jnp.sum(b * b, -1))
-    eye = jnp.eye(3, dtype=dt)
-    M = jnp.zeros((13, 13), dt)
-    M = M.at[:9, :9].set(jnp.kron(eye, saa))
-    M = M.at[:9, 9:12].set(jnp.kron(eye, sa[:, None]))
-    M = M.at[9:12, :9].set(jnp.kron(eye, sa[None, :]))
-    M = M.at[:9, 12].set(-sab.T.reshape(-1))
-    M = M.at[12, :9].set(-sab.T.reshape(-1))
-    M = M.at[9:12, 9:12].set(sw * eye)
-    M = M.at[9:12, 12].set(-sb)
-    M = M.at[12, 9:12].set(-sb)
-    M = M.at[12, 12].set(sbb)
-    H = jnp.zeros((6, 6), dt)
-    H = H.at[:3, :3].set(sw * eye)
-    H = H.at[:3, 3:].set(-_skew(sa))
-    H = H.at[3:, :3].set(_skew(sa))
-    H = H.at[3:, 3:].set(jnp.trace(saa) * eye - saa)
-    return M, H
+# the six unique entries (i ≤ k) of a symmetric 3 × 3 matrix, in this order
+_SYM = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
-def _moments_plane(a, b, nrm, w):
-    """M of Σ w (nᵀ(R a + t − b))², and the information Σ w j jᵀ, j = (n, a × n)."""
-    phi = jnp.concatenate(
-        [(nrm[:, :, None] * a[:, None, :]).reshape(-1, 9), nrm, -jnp.sum(nrm * b, -1, keepdims=True)], -1
-    )
-    M = (phi * w[:, None]).T @ phi
-    j = jnp.concatenate([nrm, jnp.cross(a, nrm)], -1)
-    H = (j * w[:, None]).T @ j
-    return M, H
+def _sym(i: int, k: int) -> int:
+    return _SYM.index((min(i, k), max(i, k)))
+
+
+def _moment_index() -> np.ndarray:
+    """Where each entry of the 13 × 13 M sits in the 10 × 10 product C of :func:`_moment_matrix`.
+
+    z = (vec R row-major, t, 1); entry p of z is (i, j) = R_ij, (i, −) = t_i or (−, −) = 1, so
+    M_pr = Σ coefficient(i, k) · monomial(j, l) with coefficient P_ik, v_i or q and monomial
+    a_j a_l, a_j or 1 by which of the indices exist."""
+    ent = [(p // 3, p % 3) for p in range(9)] + [(i, None) for i in range(3)] + [(None, None)]
+
+    def pick(x, y):
+        if x is not None and y is not None:
+            return _sym(x, y)
+        if x is None and y is None:
+            return 9
+        return 6 + (x if x is not None else y)
+
+    idx = np.empty((13, 13), np.int32)
+    for p, (i, j) in enumerate(ent):
+        for r, (k, l) in enumerate(ent):
+            idx[p, r] = 10 * pick(i, k) + pick(j, l)
+    return idx
+
+
+_M_INDEX = _moment_index()
+
+
+def _dot3(a, b):
+    """Σ_c a_c b_c over a last axis of length 3, elementwise (XLA's CPU reduction over a minor axis
+    of 3 was 4× slower, measured)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _quadratics(b, nrm, w, cfg: ColorICPConfig, colour=None):
+    """Each pair's cost as a quadratic in its moved, centred source point y = R a + t:
+    w [(1 − β)(nᵀ(y − b))² + β ‖y − b‖²] (+ Σ_ch wc_ch (g_chᵀ y + o_ch)² with ``colour`` =
+    (g, o, wc)) = yᵀ P y + 2 vᵀ y + q (β = 1: point-to-point). Returns (P as its six unique
+    entries, ``_SYM`` order, v as three, q), each of shape (n,)."""
+    beta = cfg.tangential_weight if cfg.point_to_plane else 1.0
+    wq = beta * w
+    zero = jnp.zeros_like(w)
+    P = [wq if i == k else zero for i, k in _SYM]
+    v = [-wq * b[:, i] for i in range(3)]
+    q = wq * _dot3(b, b)
+    rows = []
+    if cfg.point_to_plane:
+        rows.append((nrm, -_dot3(nrm, b), (1.0 - beta) * w))
+    if colour is not None:
+        g, o, wc = colour
+        rows += [(g[:, ch], o[:, ch], wc[:, ch]) for ch in range(3)]
+    for u, s, wr in rows:  # a row r = uᵀ y + s with weight wr
+        P = [P[m] + wr * u[:, i] * u[:, k] for m, (i, k) in enumerate(_SYM)]
+        v = [v[i] + wr * s * u[:, i] for i in range(3)]
+        q = q + wr * s * s
+    return P, v, q
+
+
+def _moment_matrix(a, P, v, q):
+    """M (13 × 13) of Σ_n (yᵀ P_n y + 2 v_nᵀ y + q_n), y = R a_n + t, so that the cost is zᵀ M z
+    with z = (vec R row-major, t, 1): one (10 × n)(n × 10) product C of the coefficients
+    (P, v, q) with the monomials (a_j a_l, a_j, 1), then M_pr = C[``_M_INDEX``]."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    coef = jnp.stack([*P, *v, q])
+    mono = jnp.stack([a0 * a0, a0 * a1, a0 * a2, a1 * a1, a1 * a2, a2 * a2, a0, a1, a2, jnp.ones_like(a0)])
+    return (coef @ mono.T).reshape(-1)[_M_INDEX]
+
+
+def _information(a, P):
+    """The 6 × 6 Gauss–Newton information Σ_n Jᵀ P_n J of the quadratics at δ = 0, J = ∂y/∂δ =
+    [I, −[a]×] (jaxlie tangent: translation, rotation)."""
+    Pm = jnp.stack([jnp.stack([P[_sym(i, k)] for k in range(3)], -1) for i in range(3)], -2)
+    S = _skew(a)
+    Htt = jnp.sum(Pm, 0)
+    Htr = -jnp.einsum("nij,njk->ik", Pm, S)
+    Hrr = -jnp.einsum("nij,njk,nkl->il", S, Pm, S)
+    return jnp.block([[Htt, Htr], [Htr.T, Hrr]])
 
 
 def _moment_residuals(delta, L):
@@ -369,7 +419,7 @@ def _smallest_eigvec(C):
     ~100× faster than ``eigh`` on CPU) and differentiable away from repeated λ_min."""
     dt = C.dtype
     tiny = jnp.finfo(dt).tiny
-    q = jnp.trace(C, axis1=-2, axis2=-1) / 3.0
+    q = (C[..., 0, 0] + C[..., 1, 1] + C[..., 2, 2]) / 3.0
     off = C[..., 0, 1] ** 2 + C[..., 0, 2] ** 2 + C[..., 1, 2] ** 2
     diag = (C[..., 0, 0] - q) ** 2 + (C[..., 1, 1] - q) ** 2 + (C[..., 2, 2] - q) ** 2
     p2 = (diag + 2.0 * off) / 6.0
@@ -380,12 +430,12 @@ def _smallest_eigvec(C):
     phi = jnp.arccos(r) / 3.0
     lam = jnp.where(pos, q + 2.0 * p * jnp.cos(phi + 2.0 * jnp.pi / 3.0), q)
     A = C - lam[..., None, None] * jnp.eye(3, dtype=dt)
-    cands = jnp.stack([jnp.cross(A[..., 0, :], A[..., 1, :]), jnp.cross(A[..., 0, :], A[..., 2, :]),
-                       jnp.cross(A[..., 1, :], A[..., 2, :])], -2)
-    n2 = jnp.sum(cands * cands, -1)
-    best = jnp.argmax(n2, -1)
-    v = jnp.take_along_axis(cands, best[..., None, None], -2)[..., 0, :]
-    vn2 = jnp.take_along_axis(n2, best[..., None], -1)[..., 0]
+    v = jnp.cross(A[..., 0, :], A[..., 1, :])
+    vn2 = _dot3(v, v)
+    for u in (jnp.cross(A[..., 0, :], A[..., 2, :]), jnp.cross(A[..., 1, :], A[..., 2, :])):
+        un2 = _dot3(u, u)
+        longer = un2 > vn2  # the first longest (argmax order)
+        v, vn2 = jnp.where(longer[..., None], u, v), jnp.where(longer, un2, vn2)
     ok = vn2 > tiny
     return jnp.where(ok[..., None], v / jnp.sqrt(jnp.where(ok, vn2, 1.0))[..., None], 0.0)
 
@@ -417,18 +467,35 @@ def _spatial_order(x, mask, cell: float):
                              vmap_method="expand_dims")
 
 
-def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) -> ColorICPResult:
+class _Fit(eqx.Module):
+    """What the (non-differentiable) ICP loop hands to the differentiable final solve."""
+
+    order_src: Int[Array, " n"]
+    order_tgt: Int[Array, " m"]
+    T: SE3
+    pairs: _Pairs
+    idx: Int[Array, "n k"]
+    ok: Bool[Array, "n k"]
+    mu: Float[Array, "n 3"]
+    cbar: Float[Array, "n 3"]
+    grad: Float[Array, "n 3 3"]
+    iterations: Int[Array, ""]
+    converged: Bool[Array, ""]
+    failed: Bool[Array, ""]
+
+
+def _iterate(src_ng, src_c, tgt_ng, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) -> _Fit:
+    """The ICP loop on constant inputs (spatial order, candidate lists, pairs, pose steps) and the
+    final pairs at its pose, in the spatially sorted point order."""
     # spatially coherent order of both clouds (results are sums over pairs: order-independent)
-    order = _spatial_order(jax.lax.stop_gradient(src), smask, cfg.max_distance)
-    src, src_c, smask = src[order], src_c[order], smask[order]
-    order = _spatial_order(jax.lax.stop_gradient(tgt), tmask, cfg.max_distance)
-    tgt, tgt_c, tmask = tgt[order], tgt_c[order], tmask[order]
-    dt = src.dtype
-    m_tgt = tgt.shape[0]
+    order_src = _spatial_order(src_ng, smask, cfg.max_distance)
+    src_ng, src_c, smask = src_ng[order_src], src_c[order_src], smask[order_src]
+    order_tgt = _spatial_order(tgt_ng, tmask, cfg.max_distance)
+    tgt_ng, tgt_c, tmask = tgt_ng[order_tgt], tgt_c[order_tgt], tmask[order_tgt]
+    dt = src_ng.dtype
+    m_tgt = tgt_ng.shape[0]
     K = cfg.n_candidates
-    src_ng = jax.lax.stop_gradient(src)
-    tgt_ng = jax.lax.stop_gradient(tgt)
-    init = jax.tree.map(lambda x: jax.lax.stop_gradient(x).astype(dt), init)
+    init = jax.tree.map(lambda x: x.astype(dt), init)
     n_valid_src = jnp.sum(smask.astype(dt))
     empty = (n_valid_src < cfg.min_correspondences) | (jnp.sum(tmask.astype(dt)) < cfg.min_correspondences)
     pad3 = jnp.zeros((1, 3), dt)
@@ -438,18 +505,9 @@ def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) 
     maxd2 = cfg.max_distance**2
     kappa2 = cfg.color_scale**2
 
-    def _moments(a, b, nrm, w):
-        if not cfg.point_to_plane:
-            return _moments_point(a, b, w)
-        beta = cfg.tangential_weight
-        Mp, Hp = _moments_plane(a, b, nrm, w)
-        Mq, Hq = _moments_point(a, b, w)
-        return (1.0 - beta) * Mp + beta * Mq, (1.0 - beta) * Hp + beta * Hq
-
-    def build(T: SE3, active) -> _Lists:
+    def build(T: SE3) -> _Lists:
         x = _apply(T, src_ng)
-        idx, dist = knn_candidates(x, tgt_ng, k=K, radius=1.5 * cfg.max_distance, query_mask=smask & active,
-                                   point_mask=tmask)
+        idx, dist = knn_candidates(x, tgt_ng, k=K, radius=1.5 * cfg.max_distance, query_mask=smask, point_mask=tmask)
         ok = idx < m_tgt
         dc = yiq_distance(src_c[:, None, :], tgtc_pad[idx], weights=lam)
         dk = dist[:, -1]
@@ -468,18 +526,27 @@ def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) 
 
     def associate(T: SE3, lists: _Lists) -> tuple[_Pairs, Float[Array, "n 3"]]:
         x = _apply(T, src_ng)
-        d2 = jnp.sum((x[:, None, :] - lists.xyz) ** 2, -1)
-        valid = lists.ok & (d2 <= maxd2)
-        score = d2 + kappa2 * lists.dc**2 if cfg.use_color else d2
-        k = jnp.argmin(jnp.where(valid, score, jnp.inf), axis=1)
-        take = lambda a: jnp.take_along_axis(a, k.reshape((-1,) + (1,) * (a.ndim - 1)), axis=1)[:, 0]
-        found = smask & jnp.any(valid, 1)
-        q = take(lists.xyz)
+        # the first best-scoring valid candidate by a running minimum over the K columns
+        # (elementwise, one fusion; argmin + take_along_axis cost several times more on CPU)
+        best = jnp.full(x.shape[:1], jnp.inf, dt)
+        q, d2_best, dc_best = jnp.zeros_like(x), jnp.zeros_like(best), jnp.zeros_like(best)
+        j = jnp.full(x.shape[:1], m_tgt, jnp.int32)
+        for col in range(K):
+            xyz = lists.xyz[:, col]
+            d2 = _dot3(x - xyz, x - xyz)
+            score = d2 + kappa2 * lists.dc[:, col] ** 2 if cfg.use_color else d2
+            better = lists.ok[:, col] & (d2 <= maxd2) & (score < best)
+            best = jnp.where(better, score, best)
+            q = jnp.where(better[:, None], xyz, q)
+            d2_best = jnp.where(better, d2, d2_best)
+            dc_best = jnp.where(better, lists.dc[:, col], dc_best)
+            j = jnp.where(better, lists.idx[:, col], j)
+        found = smask & jnp.isfinite(best)
         nq = lists.nrm
-        d = jnp.sqrt(jnp.maximum(take(d2), 0.0))
-        keep = found & (jnp.sum(nq * nq, -1) > 0.5) if cfg.point_to_plane else found
+        d = jnp.sqrt(jnp.maximum(d2_best, 0.0))
+        keep = found & (_dot3(nq, nq) > 0.5) if cfg.point_to_plane else found
         if cfg.use_color:
-            dc = take(lists.dc)
+            dc = dc_best
             mu, sd = _mean_std(dc, keep)
             keep = keep & (dc <= jnp.maximum(mu + cfg.k_sigma * sd, cfg.min_color_threshold))
         if cfg.distance_k_sigma is not None:
@@ -487,7 +554,7 @@ def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) 
             keep = keep & (d <= jnp.maximum(mu + cfg.distance_k_sigma * sd, cfg.min_distance))
         if cfg.point_to_plane:
             beta = cfg.tangential_weight
-            r = jnp.sqrt(jnp.maximum((1.0 - beta) * jnp.sum(nq * (x - q), -1) ** 2 + beta * d * d, 0.0))
+            r = jnp.sqrt(jnp.maximum((1.0 - beta) * _dot3(nq, x - q) ** 2 + beta * d * d, 0.0))
         else:
             r = d
         cnt = jnp.sum(keep.astype(dt))
@@ -496,7 +563,6 @@ def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) 
         w = keep.astype(dt)
         if cfg.loss is not None:
             w = w * cfg.loss.weight(r / sigma)
-        j = take(lists.idx)
         pairs = _Pairs(j=j, q=q, nrm=nq, d=d, inl=keep, w=w, count=cnt, rms=rms)
         return jax.lax.stop_gradient(pairs), x
 
@@ -511,25 +577,19 @@ def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) 
         mu = jnp.sum(jnp.where(ok[..., None], xyz, 0.0), 1) / cnt
         cbar = jnp.sum(jnp.where(ok[..., None], col, 0.0), 1) / cnt
         d = jnp.where(ok[..., None], xyz - mu[:, None], 0.0)
-        d = d - jnp.sum(d * nrm[:, None], -1, keepdims=True) * nrm[:, None]
+        d = d - _dot3(d, nrm[:, None])[..., None] * nrm[:, None]
         dcol = jnp.where(ok[..., None], col - cbar[:, None], 0.0)
         G = jnp.einsum("nki,nkj->nij", d, d)
-        G = G + (1e-3 * jnp.trace(G, axis1=-2, axis2=-1) / 3.0 + jnp.finfo(dt).tiny)[:, None, None] * jnp.eye(3, dtype=dt)
+        tr = G[:, 0, 0] + G[:, 1, 1] + G[:, 2, 2]
+        G = G + (1e-3 * tr / 3.0 + jnp.finfo(dt).tiny)[:, None, None] * jnp.eye(3, dtype=dt)
         b = jnp.einsum("nki,nkc->nci", d, dcol)  # (n, channel, 3)
         # G⁻¹ by the adjugate (symmetric 3 × 3)
         adj = jnp.stack([jnp.cross(G[:, 1], G[:, 2]), jnp.cross(G[:, 2], G[:, 0]), jnp.cross(G[:, 0], G[:, 1])], 1)
-        det = jnp.sum(G[:, 0] * adj[:, 0], -1)
+        det = _dot3(G[:, 0], adj[:, 0])
         grad = jnp.einsum("nij,ncj->nci", adj, b) / jnp.where(jnp.abs(det) > 0, det, 1.0)[:, None, None]
-        grad = grad - jnp.sum(grad * nrm[:, None], -1, keepdims=True) * nrm[:, None]  # in the plane
-        good = (jnp.sum(ok, -1) >= 3) & (jnp.sum(nrm * nrm, -1) > 0.5)
+        grad = grad - _dot3(grad, nrm[:, None])[..., None] * nrm[:, None]  # in the plane
+        good = (jnp.sum(ok, -1) >= 3) & (_dot3(nrm, nrm) > 0.5)
         return mu, cbar, jnp.where(good[:, None, None], grad, 0.0)
-
-    def _color_moments(a, c, lists: _Lists, w):
-        """M of γ Σ w Σ_ch λ_ch (g_chᵀ(R a + t) + g_chᵀ(c − μ) + c̄_ch − c_s,ch)²."""
-        g = lists.grad
-        off = jnp.einsum("nci,ni->nc", g, c[None] - lists.mu) + lists.cbar - src_c
-        phi = jnp.concatenate([(g[..., :, None] * a[:, None, None, :]).reshape(a.shape[0], 3, 9), g, off[..., None]], -1)
-        return jnp.einsum("ncp,nc,ncq->pq", phi, w[:, None] * lam_g[None], phi)
 
     def step(T: SE3, pairs: _Pairs, x, lists: _Lists):
         w = pairs.w
@@ -537,16 +597,19 @@ def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) 
         c = jnp.sum(w[:, None] * x, 0) / sw
         a, b = x - c, pairs.q - c
         wn = w / sw
-        M, H = _moments(a, b, pairs.nrm, wn)
+        colour = None
         if use_grad:
-            M = M + _color_moments(a, c, lists, wn)
-        L = _sqrt_psd(M)
+            # γ λ_ch (g_chᵀ(y + c − μ) + c̄_ch − c_s,ch)², y = R a + t
+            g = lists.grad
+            off = [_dot3(g[:, ch], c[None] - lists.mu) + lists.cbar[:, ch] - src_c[:, ch] for ch in range(3)]
+            colour = (g, jnp.stack(off, -1), wn[:, None] * lam_g[None])
+        L = _sqrt_psd(_moment_matrix(a, *_quadratics(b, pairs.nrm, wn, cfg, colour)))
         sol = optx.least_squares(_moment_residuals, optx.GaussNewton(rtol=1e-12, atol=1e-12), jnp.zeros(6, dt),
                                  args=L, max_steps=cfg.solver_steps, throw=False)
         delta = sol.value
         C = SE3.from_translation(c)
         T_new = jax.tree.map(lambda v: v.astype(dt), C @ SE3.exp(delta) @ C.inverse() @ T)
-        return T_new, delta, H, c
+        return T_new, delta
 
     def inner_cond(s):
         T, lists, it, conv, moved, fail = s
@@ -555,7 +618,7 @@ def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) 
     def inner_body(s):
         T, lists, it, _, _, _ = s
         pairs, x = associate(T, lists)
-        T_new, delta, _, _ = step(T, pairs, x, lists)
+        T_new, delta = step(T, pairs, x, lists)
         fail = (pairs.count < cfg.min_correspondences) | ~jnp.all(jnp.isfinite(delta))
         T_new = jax.tree.map(lambda u, v: jnp.where(fail, u, v), T, T_new)
         conv = (jnp.linalg.norm(delta[:3]) < cfg.translation_tolerance) & (
@@ -573,23 +636,46 @@ def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) 
 
     def outer_body(s):
         T, _, it, _, _ = s
-        # under vmap the body runs for every pair until the last one is done: finished pairs
-        # send no queries (their result is discarded)
-        lists = build(T, outer_cond(s))
+        lists = build(T)
         T, lists, it, conv, _, fail = jax.lax.while_loop(
             inner_cond, inner_body, (T, lists, it, jnp.asarray(False), jnp.asarray(False), jnp.asarray(False)))
         return T, lists, it, conv, fail
 
-    lists0 = jax.tree.map(jnp.zeros_like, jax.eval_shape(build, init, jnp.asarray(True)))
+    lists0 = jax.tree.map(jnp.zeros_like, jax.eval_shape(build, init))
     lists0 = eqx.tree_at(lambda l: l.T_build, lists0, init)
     T, lists, iters, conv, fail = jax.lax.while_loop(
         outer_cond, outer_body, (init, lists0, jnp.asarray(0, jnp.int32), jnp.asarray(False), empty))
-    T = jax.lax.stop_gradient(T)
+    pairs, _ = associate(T, lists)
+    return _Fit(order_src=order_src, order_tgt=order_tgt, T=T, pairs=pairs, idx=lists.idx, ok=lists.ok, mu=lists.mu,
+                cbar=lists.cbar, grad=lists.grad, iterations=iters, converged=conv, failed=fail)
 
-    # final pairs, frozen; the differentiable polish on the full residuals
-    pairs, x = associate(T, lists)
-    pairs = jax.lax.stop_gradient(pairs)
-    c = jax.lax.stop_gradient(jnp.sum(pairs.w[:, None] * x, 0) / jnp.maximum(jnp.sum(pairs.w), jnp.finfo(dt).tiny))
+
+def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) -> ColorICPResult:
+    ng = jax.lax.stop_gradient
+    dt = src.dtype
+
+    # under vmap the loop runs pair after pair (lax.map): a vmapped loop would run every pair in
+    # lockstep as long as the slowest, on batched gathers that leave the cache
+    @jax.custom_batching.sequential_vmap
+    def iterate(s, sc, t, tc, sm, tm, T0):
+        return _iterate(s, sc, t, tc, sm, tm, T0, cfg)
+
+    fit = iterate(ng(src), ng(src_c), ng(tgt), ng(tgt_c), smask, tmask, jax.tree.map(ng, init))
+    fit = jax.lax.stop_gradient(fit)
+    src, src_c, smask = src[fit.order_src], src_c[fit.order_src], smask[fit.order_src]
+    tgt, tmask = tgt[fit.order_tgt], tmask[fit.order_tgt]
+    init = jax.tree.map(lambda x: ng(x).astype(dt), init)
+    n_valid_src = jnp.sum(smask.astype(dt))
+    empty = (n_valid_src < cfg.min_correspondences) | (jnp.sum(tmask.astype(dt)) < cfg.min_correspondences)
+    pad3 = jnp.zeros((1, 3), dt)
+    lam = cfg.color_weights
+    use_grad = cfg.use_color and cfg.color_gradient_weight > 0
+    lam_g = cfg.color_gradient_weight * jnp.asarray(lam, dt)
+    T, pairs, conv, fail, iters = fit.T, fit.pairs, fit.converged, fit.failed, fit.iterations
+
+    # the differentiable polish on the full residuals, pairs frozen
+    x = _apply(T, ng(src))
+    c = jnp.sum(pairs.w[:, None] * x, 0) / jnp.maximum(jnp.sum(pairs.w), jnp.finfo(dt).tiny)
     C = SE3.from_translation(c)
     base = C.inverse() @ T
 
@@ -601,7 +687,7 @@ def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) 
         e = xd - qq
         sw = jnp.sqrt(pairs.w)
         if use_grad:
-            rc = jnp.einsum("nci,ni->nc", lists.grad, xd + c - lists.mu) + lists.cbar - src_c
+            rc = jnp.einsum("nci,ni->nc", fit.grad, xd + c - fit.mu) + fit.cbar - src_c
             rc = rc * jnp.sqrt(lam_g)[None] * sw[:, None]
             return jnp.concatenate([geometric(e, sw, t_xyz), rc], -1)
         return geometric(e, sw, t_xyz)
@@ -609,7 +695,7 @@ def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) 
     def geometric(e, sw, t_xyz):
         if cfg.point_to_plane:
             # the normals again, differentiably, from the same target neighbours
-            nn = _pca_normals(jnp.concatenate([t_xyz, pad3])[lists.idx], lists.ok)
+            nn = _pca_normals(jnp.concatenate([t_xyz, pad3])[fit.idx], fit.ok)
             nn = nn * jnp.where(jnp.sum(nn * pairs.nrm, -1) < 0, -1.0, 1.0)[:, None]
             beta = cfg.tangential_weight
             rp = (jnp.sqrt(1.0 - beta) * sw * jnp.sum(nn * e, -1))[:, None]
@@ -631,7 +717,7 @@ def _core(src, src_c, tgt, tgt_c, smask, tmask, init: SE3, cfg: ColorICPConfig) 
     # degeneracy of the geometric information at the solution (rotation scaled by the spread ℓ)
     xs = jax.lax.stop_gradient(x_fin) - c
     wn = pairs.w / jnp.maximum(jnp.sum(pairs.w), jnp.finfo(dt).tiny)
-    H = _moments(xs, xs, pairs.nrm, wn)[1]
+    H = _information(xs, _quadratics(xs, pairs.nrm, wn, cfg)[0])
     ell = jnp.sqrt(jnp.maximum(jnp.sum(wn * jnp.sum(xs * xs, -1)), 1e-12))
     S = jnp.concatenate([jnp.ones(3, dt), jnp.full((3,), 1.0, dt) / ell])
     lam_h = jnp.linalg.eigvalsh(H * S[:, None] * S[None, :])
@@ -694,8 +780,8 @@ def color_icp(
     pairs (i, j(i)) from Euclidean closest points, colour-ranked and rejected by Zhang's
     mean + k·std rule on the YIQ distance d_c = sqrt(λ1 ΔY² + λ2 ΔI² + λ3 ΔQ²).
 
-    Jit- and vmap-able (same-shape pairs; the nearest-neighbour queries loop over the batch on
-    the host). Differentiable in the point coordinates (implicit adjoint of the final solve).
+    Jit- and vmap-able (same-shape pairs; under ``vmap`` the ICP loop runs pair after pair, the
+    final solve batched). Differentiable in the point coordinates (implicit adjoint of the final solve).
 
     Args:
         source_xyz: (N, 3) source points (m), source frame.
