@@ -505,8 +505,9 @@ def plicp_pairs(
             when ``None``.
         config: :class:`jfusion.registration.PLICPConfig` shared by every pair.
         chunk_size, devices, vmap_size: as in :func:`batch_map`. Vmapped pairs iterate until the
-            slowest of them converges; ``vmap_size=1`` lets each pair stop on its own, which is
-            faster on a CPU (see ``jfusion bench --suite batch``).
+            slowest of them converges, but a round of a vmapped group costs little more than a
+            round of one pair: groups of ``vmap_size=8`` are the fastest on a CPU (see
+            ``jfusion bench --suite batch``); on an accelerator vmap the whole batch.
 
     Returns:
         :class:`jfusion.registration.RegistrationResult2D` with a leading batch axis B.

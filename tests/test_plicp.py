@@ -105,6 +105,8 @@ def test_accuracy_on_synthetic_pairs(synthetic):
     assert np.median(et) < 0.005
     code = np.asarray(res.result)
     assert np.all((code == RESULTS.success) | (code == RESULTS.max_steps) | ~ok)
+    # association cycles (ties between neighbouring lines) end the loop instead of running it out
+    assert np.all(np.asarray(res.steps) < PLICPConfig().max_iterations), np.sort(np.asarray(res.steps))[-5:]
 
 
 def test_covariance_consistency(synthetic):
@@ -278,6 +280,26 @@ def test_same_pose_as_ckdtree_reference():
         truth = np.asarray(geometry.se2_xytheta(rel(p1, p2)))
         assert np.hypot(*(ours - ref)[:2]) < 1e-3 and abs(ours[2] - ref[2]) < math.radians(0.02)
         assert np.hypot(*(ours - truth)[:2]) < 1e-3 and abs(ours[2] - truth[2]) < math.radians(0.02)
+
+
+def test_small_normal_solver_is_least_squares():
+    """SmallNormal (the pose step's linear solver): lstsq solution, gradients, and a zero step (no
+    NaN) along a direction without information."""
+    import lineax as lx
+
+    from jfusion.registration._plicp import SmallNormal
+
+    rng = np.random.default_rng(9)
+    A, b = jnp.asarray(rng.normal(size=(5, 3))), jnp.asarray(rng.normal(size=5))
+    op = lx.MatrixLinearOperator(A)
+    np.testing.assert_allclose(lx.linear_solve(op, b, SmallNormal()).value, np.linalg.lstsq(A, b, rcond=None)[0], atol=1e-12)
+    g = jax.grad(lambda v: jnp.sum(lx.linear_solve(op, v, SmallNormal()).value ** 2))(b)
+    g_ref = jax.grad(lambda v: jnp.sum(jnp.linalg.lstsq(A, v)[0] ** 2))(b)
+    np.testing.assert_allclose(g, g_ref, atol=1e-10)
+    A0 = A.at[:, 2].set(0.0)  # the third unknown has no information
+    x = lx.linear_solve(lx.MatrixLinearOperator(A0), b, SmallNormal(), throw=False).value
+    assert np.all(np.isfinite(np.asarray(x))) and float(x[2]) == 0.0
+    np.testing.assert_allclose(x[:2], np.linalg.lstsq(A0[:, :2], b, rcond=None)[0], atol=1e-12)
 
 
 def test_closed_form_line_jacobians_match_autodiff():

@@ -9,7 +9,8 @@ jitted call, and against the reference tool run frame by frame.
   thread). ``error`` = max |ΔNCC| between the batch and the loop (should be 0), and between the
   batch and OpenCV over pixels whose whole window is valid in both.
 * ``batch PL-ICP``: :func:`jfusion.batch.plicp_pairs` over B scan pairs (360 beams, the
-  registration suite's scenes; full run: also in groups of ``vmap_size=8``, the faster reported) against a loop of the single-pair jitted call
+  registration suite's scenes) in groups of ``vmap_size=8`` (full run: also the whole batch vmapped
+  and a ``lax.map``, ``vmap_size=1``; the fastest reported) against a loop of the single-pair jitted call
   (:func:`jfusion.registration.match_scans`) and a loop of Open3D point-to-plane ICP (z = 0,
   in-plane normals). ``error`` = largest |Δx|, |Δy| (mm) between batch and loop, and the median
   translation error (mm) against ground truth for the Open3D row.
@@ -139,7 +140,7 @@ def _plicp_rows(quick: bool) -> list[Row]:
     r1, r2, gt = _pairs(profile, n, 3)
     s1, s2 = _stack(profile, r1), _stack(profile, r2)
     timings, compile_s = {}, {}
-    for vs in (None,) if quick else (None, 8):
+    for vs in (8,) if quick else (8, None, 1):
         t0 = time.perf_counter()
         jax.block_until_ready(batch.plicp_pairs(s1, s2, vmap_size=vs))
         compile_s[vs] = time.perf_counter() - t0

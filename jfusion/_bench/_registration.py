@@ -4,11 +4,12 @@ Open3D point-to-plane ICP with z = 0 when ``import open3d`` works), on the same 
 Pairs: an L-shaped room with three boxes, exact ray casting (NumPy), range noise of the sensor,
 motions of σ = (8 cm, 8 cm, 2.3°) with the identity as the initial guess. 360 beams: a full-circle
 1° lidar (σ = 1 cm); 682 beams: the URG-04LX profile (σ = max(1 cm, 1 % r), 8 % invalid).
-``jfusion_ms`` is the per-pair time of one jitted ``lax.map`` call over all pairs (compile
-excluded): the pairs run one after another inside one compiled program, so each stops at its own
-convergence (a plain ``vmap`` iterates every pair until the slowest has converged, with batched
-gathers: 3–5× slower on a CPU; ``vmap`` is the choice on an accelerator);
-the references run pair by pair (their natural use) and are timed on a subset in quick mode.
+``jfusion_ms`` is the per-pair time of one jitted ``lax.map(..., batch_size=GROUP)`` call over all
+pairs (compile excluded): groups of ``GROUP`` pairs are vmapped (a round of a group costs little
+more than a round of one pair: the rounds are short sequences of small kernels) and the groups run
+one after another, so a slow pair holds back only its own group (a plain ``vmap`` of all pairs is
+the choice on an accelerator); the references run pair by pair (their natural use) and are timed
+on a subset in quick mode.
 ``error`` is the median translational error (mm) of jfusion's estimate.
 """
 
@@ -20,6 +21,9 @@ import time
 import numpy as np
 
 from . import Row, time_ms
+
+
+GROUP = 8  # pairs vmapped together (8–16 beat 1 and 32 at 360 beams on a shared 2-core CPU)
 
 
 def _room() -> np.ndarray:
@@ -141,7 +145,7 @@ def run(*, quick: bool) -> list[Row]:
     n = 200 if quick else 1000
     n_ref = 20 if quick else 200
     rows = []
-    fn = jax.jit(lambda a, b: jax.lax.map(lambda ab: plicp(*ab), (a, b)))
+    fn = jax.jit(lambda a, b: jax.lax.map(lambda ab: plicp(*ab), (a, b), batch_size=GROUP))
     for profile in (lidar360, URG_04LX):
         r1, r2, gt = _pairs(profile, n, 0)
         s1 = _stack(profile, r1)

@@ -14,8 +14,9 @@ with the reference's range noise averaged over a few beams.
 **Correspondences.** Scans are ordered by bearing, so association is *projective*: the moved
 point's bearing atan2(y, x) in scan 1's frame gives a beam index k, and the nearest valid reference
 point among beams k − W … k + W (``window``) is its neighbour — one contiguous slice of a padded
-table per point (an XLA gather with a (2W+1)-row slice), no k-d tree. Invalid beams never take
-part; full-circle (360°) scans wrap around.
+table of complex numbers x + iy per point (a gather of 2W+1 elements), no k-d tree; a second
+3-element gather fetches the chosen line. Invalid beams never take part; full-circle (360°) scans
+wrap around.
 
 **Outliers.** A pair is an inlier when the point-to-point distance is at most
 ``max_correspondence_distance`` and |r_j| ≤ τ, with τ adapted every round as
@@ -30,11 +31,15 @@ an exact quadratic form in z(T) = (t_x, t_y, cos θ, sin θ, 1):
     Σ_j w_j r_j² = z(T)ᵀ M z(T),   M = Σ_j w_j φ_j φ_jᵀ,
     φ_j = (n_x, n_y, n·p_j, n_y p_x − n_x p_y, −n·c_j)_j,
 
-so the solve sees 5 residuals L ᵀz(T) (M = L Lᵀ) instead of one per point, whatever the beam count:
-an optimistix least-squares solve (Gauss–Newton by default; any ``AbstractLeastSquaresSolver``).
+so the solve sees 5 residuals L ᵀz(T) (M = L Lᵀ, an unrolled LDLᵀ) instead of one per point,
+whatever the beam count: an optimistix least-squares solve (Gauss–Newton by default, whose 3×3
+normal equations :class:`SmallNormal` solves in closed form; any ``AbstractLeastSquaresSolver``).
 An outer ``lax.while_loop`` re-associates up to ``max_iterations`` times and stops when the pose
-moves less than ``tolerance``. The whole match is a pure JAX function of static shapes: it jits
-and vmaps over scan pairs.
+comes within ``tolerance`` of where it was one to six rounds before: it stopped moving, or ties
+between neighbouring reference lines make the association cycle (with a period of 2–6 rounds and
+an amplitude of ~10⁻⁵ m, seen on noisy scans). The whole match is a pure JAX function of static
+shapes: it jits and vmaps over scan pairs (each round of a vmapped batch costs about as much as a
+round of one pair on a CPU: the rounds are short sequences of small kernels).
 
 **Covariance.** Censi's closed form (ICRA 2007) in its Gauss–Newton form: with H = Σ J_jᵀ J_j
 (J_j = ∂r_j/∂(x, y, θ)) and g_jk = ∂r_j/∂z_k the derivative of residual j with respect to every
@@ -62,7 +67,9 @@ import math
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
+import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
@@ -72,7 +79,71 @@ from ..errors import InputError
 from ..scan import LaserScan
 from ._result import RESULTS, RegistrationResult2D
 
-__all__ = ["PLICPConfig", "ReferenceLines", "plicp", "reference_lines"]
+__all__ = ["PLICPConfig", "ReferenceLines", "SmallNormal", "plicp", "reference_lines"]
+
+
+def _ldl(M, tol: float):
+    """M = L diag(d) Lᵀ for a small symmetric PSD M (n×n, unrolled: elementwise ops only).
+
+    Returns the rows of the unit lower triangle L (nested lists of scalars) and the pivots d;
+    a pivot below ``tol`` · M_jj (a direction without information) is dropped (d_j = 0), so the
+    factor never holds a NaN."""
+    n = M.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    d, inv = [None] * n, [None] * n
+    for j in range(n):
+        dj = M[j, j] - sum(L[j][k] * L[j][k] * d[k] for k in range(j))
+        keep = dj > tol * jnp.abs(M[j, j])
+        d[j] = jnp.where(keep, dj, 0.0)
+        inv[j] = jnp.where(keep, 1.0 / jnp.where(keep, dj, 1.0), 0.0)
+        for i in range(j + 1, n):
+            L[i][j] = (M[i, j] - sum(L[i][k] * L[j][k] * d[k] for k in range(j))) * inv[j]
+    return L, d, inv
+
+
+class SmallNormal(lx.AbstractLinearSolver):
+    """Least-squares solve of a small tall system A δ = b by the normal equations AᵀA δ = Aᵀb,
+    with an unrolled LDLᵀ of AᵀA (elementwise ops: no LAPACK call, cheap under ``vmap``).
+
+    Directions without information (a dropped pivot) get a zero step, never a NaN. The transposed
+    solve (Aᵀ y = b, minimum norm) is y = A (AᵀA)⁺ b from the same factors."""
+
+    def init(self, operator, options):
+        del options
+        A = operator.as_matrix()
+        if A.shape[0] < A.shape[1]:
+            raise ValueError(f"SmallNormal: needs a tall system (m >= n), got {A.shape}")
+        G = A.T @ A
+        zeros_in = jax.tree.map(lambda t: jnp.zeros(t.shape, t.dtype), operator.in_structure())
+        zeros_out = jax.tree.map(lambda t: jnp.zeros(t.shape, t.dtype), operator.out_structure())
+        return A, _ldl(G, 16 * jnp.finfo(G.dtype).eps), (zeros_in, zeros_out), False
+
+    def compute(self, state, vector, options):
+        del options
+        A, (L, _, inv), (zeros_in, zeros_out), transposed = state
+        flat = jax.flatten_util.ravel_pytree(vector)[0]
+        b = flat if transposed else A.T @ flat
+        n = b.shape[0]
+        y = [None] * n
+        for i in range(n):
+            y[i] = b[i] - sum(L[i][k] * y[k] for k in range(i))
+        x = [None] * n
+        for i in reversed(range(n)):
+            x[i] = y[i] * inv[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))
+        x = jnp.stack(x)
+        if transposed:
+            return jax.flatten_util.ravel_pytree(zeros_out)[1](A @ x), lx.RESULTS.successful, {}
+        return jax.flatten_util.ravel_pytree(zeros_in)[1](x), lx.RESULTS.successful, {}
+
+    def transpose(self, state, options):
+        A, factors, zeros, transposed = state
+        return (A, factors, zeros, not transposed), options
+
+    def conj(self, state, options):
+        return state, options
+
+    def assume_full_rank(self):
+        return False
 
 
 class PLICPConfig(eqx.Module):
@@ -85,8 +156,10 @@ class PLICPConfig(eqx.Module):
         window: beams searched on each side of the projected bearing (W).
         normal_window: beams on each side used to fit each reference line (≥ 1).
         max_iterations: re-association rounds (outer loop).
-        max_solver_steps: optimistix steps of each pose solve.
-        tolerance: stop when the pose moves less than this (m, and rad).
+        max_solver_steps: optimistix steps of each pose solve (the first only evaluates: 3 steps
+            are 2 Gauss–Newton updates, plenty since every round starts from the last pose).
+        tolerance: stop when the pose comes back within this (m, and rad) of the pose of this
+            round or of one of the 5 before (a cycle).
         min_correspondences: fewer inliers than this → ``RESULTS.no_overlap`` (≥ 3); fewer valid
             points in either scan → ``RESULTS.empty_input``.
         degeneracy_ratio: λ_min/λ_max of the scaled structure information below which the
@@ -106,7 +179,7 @@ class PLICPConfig(eqx.Module):
     window: int = eqx.field(static=True, kw_only=True, default=4)
     normal_window: int = eqx.field(static=True, kw_only=True, default=5)
     max_iterations: int = eqx.field(static=True, kw_only=True, default=30)
-    max_solver_steps: int = eqx.field(static=True, kw_only=True, default=6)
+    max_solver_steps: int = eqx.field(static=True, kw_only=True, default=3)
     tolerance: float = eqx.field(static=True, kw_only=True, default=1e-5)
     prior_sigma: tuple[float, float] | None = eqx.field(static=True, kw_only=True, default=None)
     min_correspondences: int = eqx.field(static=True, kw_only=True, default=10)
@@ -114,7 +187,9 @@ class PLICPConfig(eqx.Module):
     degeneracy_window: int = eqx.field(static=True, kw_only=True, default=15)
     max_variance: float = eqx.field(static=True, kw_only=True, default=1e2)
     loss: AbstractLoss | None = eqx.field(kw_only=True, default=HuberLoss(delta=1.345))
-    solver: optx.AbstractLeastSquaresSolver = eqx.field(kw_only=True, default=optx.GaussNewton(rtol=1e-10, atol=1e-10))
+    solver: optx.AbstractLeastSquaresSolver = eqx.field(
+        kw_only=True, default=optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=SmallNormal())
+    )
 
     def __check_init__(self):
         if not self.max_correspondence_distance > 0:
@@ -160,6 +235,11 @@ class ReferenceLines(eqx.Module):
     extent: Float[Array, " n"]
 
 
+def _dot2(a, b):
+    """a · b over a last axis of 2 (written out: XLA's reductions over 2 elements are slow on CPU)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
 def _full_circle(n: int, inc) -> Bool[Array, ""]:
     return jnp.abs(inc) * n >= 2.0 * math.pi - 0.5 * jnp.abs(inc)
 
@@ -182,18 +262,11 @@ def _line_jacobians(scan: LaserScan, lines: ReferenceLines, full):
     e_y u_x), ∂b = 2 w_k (e_x u_x − e_y u_y) (the centroid terms cancel since Σ w e = 0), and
     n·∂c/∂z_k = w_k (n·u_k)/W. Returns (∂φ/∂z, n·∂c/∂z).
     """
-    n = scan.ranges.shape[0]
-    k_all = lines.weights.shape[1]
-    h = k_all // 2
-    pad = _shifted(_beam_table(scan), full, h)
+    h = lines.weights.shape[1] // 2
+    win = _windows(_beam_table(scan), full, h)
     cnt = jnp.maximum(jnp.sum(lines.weights, axis=-1), 1.0)
-    es, us = [], []
-    for k in range(k_all):
-        row = pad[k : k + n]
-        u = row[:, 1:3]
-        es.append(row[:, 0:1] * u - lines.centres)
-        us.append(u)
-    e, u, w = jnp.stack(es, axis=1), jnp.stack(us, axis=1), lines.weights  # (n, K, 2)
+    u, w = win[..., 1:3], lines.weights  # (n, K, 2), (n, K)
+    e = win[..., 0:1] * u - lines.centres[:, None, :]
     sxx = jnp.sum(w * e[..., 0] ** 2, axis=1)
     syy = jnp.sum(w * e[..., 1] ** 2, axis=1)
     sxy = jnp.sum(w * e[..., 0] * e[..., 1], axis=1)
@@ -204,7 +277,7 @@ def _line_jacobians(scan: LaserScan, lines: ReferenceLines, full):
     db = 2.0 * w * (e[..., 0] * u[..., 0] - e[..., 1] * u[..., 1])
     inv = jnp.where(spread, 0.5 / jnp.where(spread, rho2, 1.0), 0.0)
     dphi = (b[:, None] * da - a[:, None] * db) * inv[:, None]
-    dcn = w * jnp.sum(lines.normals[:, None, :] * u, axis=-1) / cnt[:, None]
+    dcn = w * _dot2(lines.normals[:, None, :], u) / cnt[:, None]
     return dphi, dcn
 
 
@@ -222,6 +295,13 @@ def _shifted(tab, full, h: int):
     return jnp.where(full, wrapped, jnp.concatenate([zeros, tab, zeros], axis=0))
 
 
+def _windows(tab, full, h: int):
+    """(n, 2h + 1, c): row i holds the table rows i − h … i + h (wrapped on full circles, else zero)."""
+    n = tab.shape[0]
+    pad = _shifted(tab, full, h)
+    return jnp.stack([pad[k : k + n] for k in range(2 * h + 1)], axis=1)
+
+
 def reference_lines(scan: LaserScan, *, normal_window: int = 3) -> ReferenceLines:
     """The local line of every beam of a reference scan: a TLS fit over neighbours on its surface.
 
@@ -230,9 +310,10 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3) -> ReferenceLine
     up to ~75°). The line passes through their centroid c_i with normal n_i, the minor axis of their
     scatter: n = (−sin φ, cos φ), φ = ½ atan2(2 S_xy, S_xx − S_yy).
 
-    The moments are accumulated about p_i over 2h + 1 static shifts of the scan (one padded copy,
-    contiguous slices: no gather), S = Σ w d dᵀ − (Σ w d)(Σ w d)ᵀ / Σ w with d = q_k − p_i, so the
-    cost is O(n h) elementwise work on (n,) vectors.
+    The moments are accumulated about p_i over the (n, 2h + 1) window of static shifts of the scan
+    (one padded copy, contiguous slices: no gather), S = Σ w d dᵀ − (Σ w d)(Σ w d)ᵀ / Σ w with
+    d = q_k − p_i: O(n h) elementwise work, reduced over the window (reductions, whose results XLA
+    materialises, rather than a chain of adds it would refit inside every later gather).
 
     Args:
         scan: the reference scan (a single scan).
@@ -244,23 +325,18 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3) -> ReferenceLine
     n = scan.ranges.shape[0]
     h = normal_window
     full = _full_circle(n, scan.angle_increment)
-    tab = _beam_table(scan)
-    pad = _shifted(tab, full, h)
-    p = tab[:, 0:1] * tab[:, 1:3]
+    win = _windows(_beam_table(scan), full, h)  # (n, 2h + 1, 4)
+    r = win[:, h, 0]
+    q = win[..., 0:1] * win[..., 1:3]
+    p = q[:, h]
+    d = q - p[:, None, :]
+    dx, dy = d[..., 0], d[..., 1]
+    gate = 0.05 + 4.0 * jnp.abs(scan.angle_increment) * r[:, None] * jnp.abs(jnp.arange(-h, h + 1, dtype=r.dtype))
     valid = scan.valid
-    reach = 4.0 * tab[:, 0] * jnp.abs(scan.angle_increment)
-    ws = []
-    s0 = jnp.zeros(n, tab.dtype)
-    sx, sy, sxx, syy, sxy = s0, s0, s0, s0, s0
-    for k in range(-h, h + 1):
-        row = pad[h + k : h + k + n]
-        dx = row[:, 0] * row[:, 1] - p[:, 0]
-        dy = row[:, 0] * row[:, 2] - p[:, 1]
-        gate = 0.05 + reach * abs(k)
-        w = ((row[:, 3] > 0.5) & valid & (dx * dx + dy * dy <= gate * gate)).astype(tab.dtype)
-        ws.append(w)
-        s0, sx, sy = s0 + w, sx + w * dx, sy + w * dy
-        sxx, syy, sxy = sxx + w * dx * dx, syy + w * dy * dy, sxy + w * dx * dy
+    w = ((win[..., 3] > 0.5) & valid[:, None] & (dx * dx + dy * dy <= gate * gate)).astype(r.dtype)
+    # reductions over the window: their results are materialised (never refitted inside a gather)
+    s0, sx, sy = jnp.sum(w, axis=1), jnp.sum(w * dx, axis=1), jnp.sum(w * dy, axis=1)
+    sxx, syy, sxy = jnp.sum(w * dx * dx, axis=1), jnp.sum(w * dy * dy, axis=1), jnp.sum(w * dx * dy, axis=1)
     cnt = jnp.maximum(s0, 1.0)
     mx, my = sx / cnt, sy / cnt
     sxx, syy, sxy = sxx - cnt * mx * mx, syy - cnt * my * my, sxy - cnt * mx * my
@@ -271,47 +347,62 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3) -> ReferenceLine
     nrm = jnp.stack([-jnp.sin(phi), jnp.cos(phi)], axis=-1)
     c = p + jnp.stack([mx, my], axis=-1)
     ok = valid & (s0 >= 2) & spread
-    return ReferenceLines(points=p, centres=c, normals=nrm, ok=ok, weights=jnp.stack(ws, axis=-1), extent=major)
+    return ReferenceLines(points=p, centres=c, normals=nrm, ok=ok, weights=w, extent=major)
 
 
-def _table(lines: ReferenceLines, full, window: int):
-    """(n + 2W, 7) rows [p, c, n, ok] padded by W rows each side (wrapped for full circles)."""
-    rows = jnp.concatenate(
-        [lines.points, lines.centres, lines.normals, lines.ok[:, None].astype(lines.points.dtype)], axis=-1
-    )
+_CYCLE = 6  # past poses remembered to stop association cycles (see plicp's loop)
+_FAR = 1e6  # (m) stand-in position of reference beams without a line: never the nearest
+
+
+def _point_table(lines: ReferenceLines, full, window: int):
+    """(n + 2W,) reference points as complex numbers x + iy, padded by W each side (wrapped for
+    full circles); beams without a line (and the padding of open scans) sit far away."""
+    far = jnp.asarray(_FAR, lines.points.dtype)
+    pts = jnp.where(lines.ok, jax.lax.complex(lines.points[:, 0], lines.points[:, 1]), jax.lax.complex(far, far))
     if window == 0:
-        return rows
-    wrapped = jnp.concatenate([rows[-window:], rows, rows[:window]], axis=0)
-    zeros = jnp.zeros((window, rows.shape[1]), rows.dtype)
-    return jnp.where(full, wrapped, jnp.concatenate([zeros, rows, zeros], axis=0))
+        return pts
+    pad = jnp.full((window,), jax.lax.complex(far, far))
+    wrapped = jnp.concatenate([pts[-window:], pts, pts[:window]])
+    return jnp.where(full, wrapped, jnp.concatenate([pad, pts, pad]))
 
 
-def _associate(q, table, n: int, full, angle_min, inc, window: int):
-    """Projective association of moved points q (m, 2): (row [p, c, n], squared distance, found, j)."""
+class _Projection(eqx.Module):
+    """Scan 2 moved by a pose, and where each point's bearing falls in scan 1."""
+
+    q: Float[Array, "m 2"]  # moved points
+    start: Int[Array, " m"]  # first candidate row of the padded point table
+    near: Bool[Array, " m"]  # the bearing falls within the scan (± W beams)
+
+
+def _project(x, p2, n: int, full, angle_min, inc, window: int) -> _Projection:
+    """Move p2 by x = (t, θ); bearing index k = round((atan2(q_y, q_x) − θ_min)/Δθ) (wrapped)."""
+    c, s = jnp.cos(x[2]), jnp.sin(x[2])
+    q = jnp.stack([c * p2[:, 0] - s * p2[:, 1] + x[0], s * p2[:, 0] + c * p2[:, 1] + x[1]], axis=-1)
     period = 2.0 * math.pi / jnp.abs(inc)
     u = (jnp.arctan2(q[:, 1], q[:, 0]) - angle_min) / inc
     u = u - period * jnp.round((u - 0.5 * (n - 1)) / period)
     k = jnp.round(u).astype(jnp.int32)
     k = jnp.where(full, jnp.mod(k, n), k)
     near = (k >= -window) & (k <= n - 1 + window)
-    start = jnp.clip(k, 0, n - 1)
+    return _Projection(q=q, start=jnp.clip(k, 0, n - 1), near=near)
+
+
+def _associate(pr: _Projection, points, n: int, full, window: int):
+    """Projective association of the moved points: (beam j, squared distance, found).
+
+    The candidates are one (2W+1)-slice of the complex point table per point: a single gather of
+    2W+1 elements (one complex number carries both coordinates). The projection comes in
+    computed (carried by the loop), so the fusion over the candidates does no trigonometry."""
     size = 2 * window + 1
-    cand = table[start[:, None] + jnp.arange(size, dtype=jnp.int32)[None, :]]  # one gather
-    d = q[:, None, :] - cand[..., 0:2]
-    d2 = jnp.where(cand[..., 6] > 0.5, jnp.sum(d * d, axis=-1), jnp.inf)
-    a = jnp.argmin(d2, axis=-1)
-    onehot = (jnp.arange(size)[None, :] == a[:, None]).astype(q.dtype)
-    row = jnp.sum(onehot[..., None] * cand, axis=1)
+    cand = points[pr.start[:, None] + jnp.arange(size, dtype=jnp.int32)[None, :]]  # one gather
+    d = jax.lax.complex(pr.q[:, 0], pr.q[:, 1])[:, None] - cand
+    d2 = jnp.real(d) ** 2 + jnp.imag(d) ** 2
     d2min = jnp.min(d2, axis=-1)
-    found = near & jnp.isfinite(d2min)
-    offset = start + a.astype(jnp.int32) - window
+    a = jnp.min(jnp.where(d2 <= d2min[:, None], jnp.arange(size, dtype=jnp.int32), size), axis=-1)  # first nearest
+    found = pr.near & (d2min < 0.25 * _FAR * _FAR)
+    offset = pr.start + a - window
     j = jnp.where(full, jnp.mod(offset, n), jnp.clip(offset, 0, n - 1))
-    return row, jnp.where(found, d2min, 0.0), found, j
-
-
-def _move(x, p):
-    c, s = jnp.cos(x[2]), jnp.sin(x[2])
-    return jnp.stack([c * p[:, 0] - s * p[:, 1] + x[0], s * p[:, 0] + c * p[:, 1] + x[1]], axis=-1)
+    return j, jnp.where(found, d2min, 0.0), found
 
 
 def _z(x):
@@ -329,7 +420,7 @@ def _moment_residuals(x, args):
 
 class _Association(eqx.Module):
     nrm: Float[Array, "m 2"]
-    ctr: Float[Array, "m 2"]
+    nc: Float[Array, " m"]
     r: Float[Array, " m"]
     inl: Bool[Array, " m"]
     j: Int[Array, " m"]
@@ -339,28 +430,30 @@ class _Association(eqx.Module):
     rms: Float[Array, ""]
 
 
-def _associate_at(x, tau, p2, v2, table, n1, full, scan1, cfg: PLICPConfig) -> _Association:
-    q = _move(x, p2)
-    row, d2, found, j = _associate(q, table, n1, full, scan1.angle_min, scan1.angle_increment, cfg.window)
-    ctr, nrm = row[:, 2:4], row[:, 4:6]
-    r = jnp.sum(nrm * (q - ctr), axis=-1)
+def _associate_at(pr: _Projection, tau, v2, points, lines3, n1, full, cfg: PLICPConfig) -> _Association:
+    q = pr.q
+    j, d2, found = _associate(pr, points, n1, full, cfg.window)
+    row = lines3[j]  # [n, n·c] of the chosen line: a 3-element gather
+    nrm, nc = row[:, 0:2], row[:, 2]
+    r = _dot2(nrm, q) - nc
     maxd = cfg.max_correspondence_distance
     inl = v2 & found & (d2 <= maxd * maxd) & (jnp.abs(r) <= tau)
-    m = jnp.sum(inl.astype(p2.dtype))
+    m = jnp.sum(inl.astype(q.dtype))
     rms = jnp.sqrt(jnp.sum(jnp.where(inl, r * r, 0.0)) / jnp.maximum(m, 1.0))
-    return _Association(nrm=nrm, ctr=ctr, r=r, inl=inl, j=j, d2=d2, found=found, count=m, rms=rms)
+    return _Association(nrm=nrm, nc=nc, r=r, inl=inl, j=j, d2=d2, found=found, count=m, rms=rms)
 
 
-def _moment_sqrt(p2, a: _Association, w):
-    """L with L Lᵀ = M = Σ w φ φᵀ (5×5), via the eigen-decomposition (M is PSD, maybe singular)."""
+def _moment_factor(p2, a: _Association, w):
+    """L with L Lᵀ = M = Σ w φ φᵀ (5×5), by an unrolled LDLᵀ (M is PSD, maybe singular)."""
     nx, ny = a.nrm[:, 0], a.nrm[:, 1]
-    phi = jnp.stack(
-        [nx, ny, nx * p2[:, 0] + ny * p2[:, 1], ny * p2[:, 0] - nx * p2[:, 1], -jnp.sum(a.nrm * a.ctr, axis=-1)],
-        axis=-1,
-    )
+    phi = jnp.stack([nx, ny, nx * p2[:, 0] + ny * p2[:, 1], ny * p2[:, 0] - nx * p2[:, 1], -a.nc], axis=-1)
     M = (phi * w[:, None]).T @ phi
-    lam, V = jnp.linalg.eigh(M)
-    return V * jnp.sqrt(jnp.maximum(lam, 0.0))[None, :]
+    L, d, _ = _ldl(M, 16 * jnp.finfo(M.dtype).eps)
+    cols = []
+    for j in range(5):
+        s = jnp.sqrt(d[j])
+        cols.append(jnp.stack([jnp.zeros_like(s) if i < j else (s if i == j else L[i][j] * s) for i in range(5)]))
+    return jnp.stack(cols, axis=1)
 
 
 def _censi_covariance(
@@ -379,18 +472,25 @@ def _censi_covariance(
     h = lines.weights.shape[1] // 2
     full = _full_circle(n1, scan1.angle_increment)
     dphi, dcn = _line_jacobians(scan1, lines, full)
+    # per reference beam [c, extent, Σ_k ∂φ², Σ_k ∂φ n·∂c, Σ_k (n·∂c)²], gathered once per point
+    per_line = jnp.stack(
+        [lines.centres[:, 0], lines.centres[:, 1], lines.extent,
+         jnp.sum(dphi * dphi, -1), jnp.sum(dphi * dcn, -1), jnp.sum(dcn * dcn, -1)], axis=-1,
+    )  # fmt: skip
+    row = per_line[a.j]
     p2 = z2[:, None] * u2
     q = jnp.stack([c * p2[:, 0] - s * p2[:, 1] + x[0], s * p2[:, 0] + c * p2[:, 1] + x[1]], axis=-1)
     dq = jnp.stack([-s * p2[:, 0] - c * p2[:, 1], c * p2[:, 0] - s * p2[:, 1]], axis=-1)
-    J = jnp.concatenate([a.nrm, jnp.sum(a.nrm * dq, axis=-1, keepdims=True)], axis=-1)
+    J = jnp.concatenate([a.nrm, _dot2(a.nrm, dq)[:, None]], axis=-1)
     w = a.inl.astype(dtype)
     m = jnp.sum(w)
     J = J * w[:, None]
     # ∂r/∂z_k of the reference beams of the line: −(t·(q − c)) ∂φ/∂z_k − n·∂c/∂z_k
     tng = jnp.stack([-a.nrm[:, 1], a.nrm[:, 0]], axis=-1)
-    alpha = jnp.sum(tng * (q - a.ctr), axis=-1) * w
-    g1 = alpha[:, None] * dphi[a.j] - dcn[a.j] * w[:, None]
-    g2 = jnp.sum(a.nrm * jnp.stack([c * u2[:, 0] - s * u2[:, 1], s * u2[:, 0] + c * u2[:, 1]], axis=-1), axis=-1) * w
+    alpha = _dot2(tng, q - row[:, 0:2]) * w
+    # Σ_k g1_jk² with g1_jk = α_j ∂φ_k − w_j n·∂c_k (the reference beams of residual j's line)
+    g1sq = alpha * alpha * row[:, 3] - 2.0 * alpha * w * row[:, 4] + w * w * row[:, 5]
+    g2 = _dot2(a.nrm, jnp.stack([c * u2[:, 0] - s * u2[:, 1], s * u2[:, 0] + c * u2[:, 1]], axis=-1)) * w
     rw = a.r * w
     H = J.T @ J
     # B_l = Σ_j J_jᵀ g_jl over the residuals whose line uses beam l: sum J α and J per line first
@@ -403,14 +503,14 @@ def _censi_covariance(
         B1 = B1 + _shift_rows(contrib, full, k - h)
     B2 = J * g2[:, None]
     mid = B1.T @ B1 + B2.T @ B2
-    gnorm = jnp.sum(g1 * g1) + jnp.sum(g2 * g2)
+    gnorm = jnp.sum(g1sq) + jnp.sum(g2 * g2)
     sigma2 = jnp.sum(rw * rw) / jnp.maximum(gnorm, 1e-12) * m / jnp.maximum(m - 3.0, 1.0)
     # Noise in the reference normals adds spurious information E[δφ²] j_t j_tᵀ along each line's
     # tangent (j_t = ∂J/∂φ); remove its expectation so that a direction the scene does not
     # constrain (a corridor's axis) keeps no information: H_c = H − Σ σ_φ² j_t j_tᵀ, PSD-clipped.
     sig_z2 = jnp.maximum(sigma2, floor_z2)
-    jt = jnp.concatenate([tng, jnp.sum(tng * dq, axis=-1, keepdims=True)], axis=-1) * w[:, None]
-    var_phi = sig_z2 / jnp.maximum(lines.extent[a.j], 1e-12)
+    jt = jnp.concatenate([tng, _dot2(tng, dq)[:, None]], axis=-1) * w[:, None]
+    var_phi = sig_z2 / jnp.maximum(row[:, 2], 1e-12)
     Hc = H - (jt * var_phi[:, None]).T @ jt
     lam_c, V_c = jnp.linalg.eigh(Hc)
     Hc = (V_c * jnp.maximum(lam_c, 0.0)[None, :]) @ V_c.T
@@ -489,7 +589,8 @@ def plicp(
     n1 = scan1.ranges.shape[0]
     lines = jax.lax.stop_gradient(reference_lines(scan1, normal_window=cfg.normal_window))
     full = _full_circle(n1, scan1.angle_increment)
-    table = _table(lines, full, cfg.window)
+    points = _point_table(lines, full, cfg.window)
+    lines3 = jnp.concatenate([lines.normals, _dot2(lines.normals, lines.centres)[:, None]], axis=-1)
     p2 = jax.lax.stop_gradient(scan2.points().astype(dtype))
     v2 = scan2.valid
     n_valid2 = jnp.sum(v2.astype(dtype))
@@ -501,21 +602,24 @@ def plicp(
         st, sr = cfg.prior_sigma
         inv_prior = jnp.asarray([1.0 / st, 1.0 / st, 1.0 / sr], dtype)
 
-    def assoc(x, tau):
-        return _associate_at(x, tau, p2, v2, table, n1, full, scan1, cfg)
+    def project(x):
+        return _project(x, p2, n1, full, scan1.angle_min, scan1.angle_increment, cfg.window)
+
+    def assoc(pr, tau):
+        return _associate_at(pr, tau, v2, points, lines3, n1, full, cfg)
 
     def cond(state):
-        _, _, it, done = state
+        _, _, _, _, it, done = state
         return (it < cfg.max_iterations) & ~done
 
     def body(state):
-        x, tau, it, _ = state
-        a = jax.lax.stop_gradient(assoc(x, tau))
+        x, pr, tau, seen, it, _ = state
+        a = jax.lax.stop_gradient(assoc(pr, tau))
         sigma = jnp.maximum(a.rms, sig_min)
         w = a.inl.astype(dtype)
         if cfg.loss is not None:
             w = w * cfg.loss.weight(a.r / sigma)
-        L = _moment_sqrt(p2, a, w) / sigma
+        L = _moment_factor(p2, a, w) / sigma
         sol = optx.least_squares(
             _moment_residuals, cfg.solver, x, args=(L, x0, inv_prior), max_steps=cfg.max_solver_steps, throw=False
         )
@@ -523,25 +627,33 @@ def plicp(
         x_new = jnp.where(ok, sol.value, x)
         x_new = x_new.at[2].set(geometry.wrap_angle(x_new[2]))
         tau_new = jnp.clip(3.0 * a.rms, cfg.min_threshold, cfg.max_correspondence_distance).astype(dtype)
-        dx = jnp.abs(x_new - x)
-        small = (jnp.max(dx[:2]) < cfg.tolerance) & (jnp.abs(geometry.wrap_angle(x_new[2] - x[2])) < cfg.tolerance)
-        return x_new, tau_new, it + 1, small | ~ok
+        # converged when the pose is back (within tolerance) at this one or one of the _CYCLE before it:
+        # ties between neighbouring reference lines can make the association cycle for ever
+        d = jnp.abs(x_new[None, :] - seen)
+        d = jnp.maximum(jnp.max(d[:, :2], axis=1), jnp.abs(geometry.wrap_angle(d[:, 2])))
+        small = jnp.min(d) < cfg.tolerance
+        seen = jnp.concatenate([x_new[None, :], seen[:-1]], axis=0)
+        # the next projection is computed here, so that it enters the next association as data
+        return x_new, project(x_new), tau_new, seen, it + 1, small | ~ok
 
-    state0 = (x0, jnp.asarray(cfg.max_correspondence_distance, dtype), jnp.asarray(0, jnp.int32), empty)
-    x, tau, steps, done = jax.lax.while_loop(cond, body, state0)
+    tau0 = jnp.asarray(cfg.max_correspondence_distance, dtype)
+    seen0 = jnp.broadcast_to(x0, (_CYCLE, 3))
+    state0 = (x0, project(x0), tau0, seen0, jnp.asarray(0, jnp.int32), empty)
+    x, pr, tau, _, steps, done = jax.lax.while_loop(cond, body, state0)
     x = jax.lax.stop_gradient(x)
-    a = assoc(x, tau)
+    a = assoc(jax.lax.stop_gradient(pr), tau)
     m = a.count
     fail = empty | (m < cfg.min_correspondences)
     # degeneracy: information of the scene's structure, judged with wide-window normals (noise in
     # short-window normals fakes information along a corridor's axis)
-    rad2 = jnp.sum(jnp.where(a.inl, jnp.sum(p2 * p2, axis=-1), 0.0)) / jnp.maximum(m, 1.0)
+    rad2 = jnp.sum(jnp.where(a.inl, _dot2(p2, p2), 0.0)) / jnp.maximum(m, 1.0)
     S = jnp.asarray([1.0, 1.0, 0.0], dtype) + jnp.asarray([0.0, 0.0, 1.0], dtype) * jnp.sqrt(jnp.maximum(rad2, 1e-6))
     wide = reference_lines(scan1, normal_window=cfg.degeneracy_window)
-    nw = jnp.where((a.inl & wide.ok[a.j])[:, None], wide.normals[a.j], 0.0)
+    wide3 = jnp.where(wide.ok[:, None], wide.normals, 0.0)[a.j]
+    nw = jnp.where(a.inl[:, None], wide3, 0.0)
     c_, s_ = jnp.cos(x[2]), jnp.sin(x[2])
     dq = jnp.stack([-s_ * p2[:, 0] - c_ * p2[:, 1], c_ * p2[:, 0] - s_ * p2[:, 1]], axis=-1)
-    Jw = jnp.concatenate([nw, jnp.sum(nw * dq, axis=-1, keepdims=True)], axis=-1) / S[None, :]
+    Jw = jnp.concatenate([nw, _dot2(nw, dq)[:, None]], axis=-1) / S[None, :]
     lam_s, V_s = jnp.linalg.eigh(Jw.T @ Jw)
     degenerate = lam_s[0] < cfg.degeneracy_ratio * jnp.maximum(lam_s[-1], jnp.finfo(dtype).tiny)
     null = jnp.where(degenerate, V_s[:, 0], 0.0)
