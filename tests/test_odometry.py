@@ -1,6 +1,7 @@
-"""Batched and sequential laser odometry on a synthetic sequence with known poses, the matcher
-registry (PL-ICP and Hausdorff by name, same result type), the pose helpers, the ``jfusion
-odometry`` pipeline on the first scans of the Intel log, and (slow) the whole Intel log."""
+"""Batched and sequential laser odometry on a synthetic sequence with known poses, scan to map
+against scan to keyframe on a synthetic loop, the matcher registry (PL-ICP and Hausdorff by name,
+same result type), the pose helpers, the ``jfusion odometry`` pipeline on the first scans of the
+Intel log, and (slow) the whole Intel log, scan to keyframe + pose graph and scan to map."""
 
 import json
 import math
@@ -149,6 +150,21 @@ def test_intel_full_log_relations(shared_data, tmp_path):
     assert rep["loop_closures"] > 1000
 
 
+@pytest.mark.slow
+def test_intel_full_log_scan_to_map(shared_data, tmp_path):
+    """`jfusion odometry --mode map` on the whole Intel log: scan matching alone (no pose graph)."""
+    from jfusion._cli import main
+
+    log, rel = _intel(shared_data)
+    argv = ["odometry", str(log), "--relations", str(rel), "--mode", "map", "--out", str(tmp_path), "--quiet"]
+    assert main(argv) == 0
+    rep = json.loads((tmp_path / "report.json").read_text())
+    r = rep["relations"]
+    # measured: 0.0302 ± 0.0622 m, 0.366 ± 0.566° (scan to keyframe: 1.124 m, 5.75°)
+    assert rep["mode"] == "map" and r["count"] == 2984 and rep["revisited_scans"] > 1000
+    assert r["trans_mean_m"] <= 0.10 and r["trans_median_m"] < 0.02 and r["rot_mean_deg"] < 1.0
+
+
 def test_render_scan_reproduces_a_full_circle_scan_and_keeps_the_nearest():
     from jfusion.registration import render_scan
 
@@ -173,14 +189,58 @@ def test_render_scan_reproduces_a_full_circle_scan_and_keeps_the_nearest():
         render_scan(world, pose, n_beams=4)
 
 
-def test_scan_to_map_sequential_odometry(sequence):
-    """Scan-to-map mode on the synthetic sequence: every scan matched, end error within 3 cm."""
-    scans, path, d, odo = sequence
-    seq = sequential_odometry(scans, init=odo, map_radius=3.0)
-    est = compose_poses(relative_poses(seq.poses), start=path[0])
-    assert seq.matched.all()
-    assert np.hypot(*(est[-1, :2] - path[-1, :2])) < 0.03
-    err = relative_poses(est) - d
-    assert np.median(np.hypot(err[:, 0], err[:, 1])) < 0.01
+def test_render_scan_averages_one_surface():
+    from jfusion.registration import render_scan
+
+    # three points on the bearing 0 bin: two of one surface (2 cm apart) and one behind it
+    pts = np.array([[2.0, 0.0], [2.02, 0.0], [2.6, 0.0]])
+    view = render_scan(pts, (0.0, 0.0, 0.0), n_beams=9, depth_tolerance=0.05, dtype=jnp.float64)
+    k = int(np.flatnonzero(np.asarray(view.valid))[0])
+    assert np.asarray(view.valid).sum() == 1 and float(view.ranges[k]) == pytest.approx(2.01)
+    nearest = render_scan(pts, (0.0, 0.0, 0.0), n_beams=9, dtype=jnp.float64)
+    assert float(nearest.ranges[k]) == pytest.approx(2.0)
+    with pytest.raises(InputError, match="depth_tolerance"):
+        render_scan(pts, (0.0, 0.0, 0.0), n_beams=9, depth_tolerance=-1.0)
+
+
+def _loop(n=60, loops=1.25, seed=0):
+    """1¼ laps around the box at (−2, −1) of the room (≈ 25 cm, 7.5° a scan; 3 cm range noise,
+    odometry noise 1 cm, 0.5° a step)."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 2 * math.pi * loops, n)
+    path = np.stack([-0.5 + 2.3 * np.cos(t), -1.0 + 1.5 * np.sin(t), t + math.pi / 2], -1)
+    assert all(_free(p) for p in path)
+    profile = SensorProfile(**{**SICK_PLS.__dict__, "name": "sick_3cm", "noise_abs": 0.03})
+    scans = [make_scan(profile, ROOM, p, rng) for p in path]
+    d = relative_poses(path)
+    odo = d + rng.normal(0, (0.01, 0.01, math.radians(0.5)), d.shape)
+    return jax.tree.map(lambda *a: jnp.stack(a), *scans), path, odo
+
+
+def test_scan_to_map_removes_the_drift_on_a_revisit():
+    """Scan to map (local map + the map of the first lap) against scan to keyframe on a loop: the
+    second lap is matched to the first lap's keyframes, so the end pose drifts less."""
+    scans, path, odo = _loop()
+    end = lambda seq: np.hypot(*(compose_poses(relative_poses(seq.poses), start=path[0])[-1, :2] - path[-1, :2]))
+    kf = sequential_odometry(scans, init=odo)
+    sm = sequential_odometry(scans, init=odo, map_radius=1.0, revisit_age=8)
+    assert not kf.revisited.any() and sm.matched.mean() > 0.9
+    # measured: keyframes 7.9 cm, map 3.0 cm (13 scans of the second lap on the first lap's map)
+    assert sm.revisited[-10:].all() and not sm.revisited[:30].any()
+    assert end(sm) < 0.04 and end(sm) < 0.5 * end(kf)
     with pytest.raises(InputError, match="map_radius"):
         sequential_odometry(scans, method="hausdorff", map_radius=3.0)
+    with pytest.raises(InputError, match="revisit_age"):
+        sequential_odometry(scans, map_radius=3.0, revisit_age=0)
+
+
+def test_odometry_pipeline_option_errors(tmp_path):
+    from jfusion.pipelines._odometry import run_odometry
+
+    log = tmp_path / "none.log"  # the options are checked before the log is read
+    with pytest.raises(InputError, match="pl-icp"):
+        run_odometry(log, out=tmp_path, mode="map", matcher="hausdorff")
+    with pytest.raises(InputError, match="graph"):
+        run_odometry(log, out=tmp_path, mode="map", graph=True)
+    with pytest.raises(InputError, match="map_radius"):
+        run_odometry(log, out=tmp_path, mode="pairwise", map_radius=3.0)

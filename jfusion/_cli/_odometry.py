@@ -13,12 +13,14 @@ def register(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=(
             "Match the log's laser scans (FLASER with any beam count, or ROBOTLASER1) scan to keyframe\n"
-            "with the wheel odometry as the prediction, optionally close loops and optimise the pose\n"
-            "graph, and score the trajectory with the relations metric of Kuemmerle et al. (2009).\n"
+            "(or, with --mode map, scan to a local map and to the map of earlier visits) with the wheel\n"
+            "odometry as the prediction, optionally close loops and optimise the pose graph, and score\n"
+            "the trajectory with the relations metric of Kuemmerle et al. (2009).\n"
             "Writes DIR/trajectory.txt (TUM: t x y z qx qy qz qw), DIR/trajectory.png, DIR/map.png and\n"
             "DIR/report.json (relations.trans_mean_m, relations.rot_mean_deg, scans, pairs_per_s, ...).\n\n"
             "examples:\n"
             "  jfusion odometry intel.clf.bz2 --relations intel.relations --out intel_out\n"
+            "  jfusion odometry intel.clf.bz2 --relations intel.relations --mode map --out intel_map\n"
             "  jfusion odometry intel.clf.bz2 --relations intel.relations --graph --out intel_slam\n"
             "  jfusion odometry fr079.log --matcher hausdorff --max-scans 500 --out fr079_out"
         ),
@@ -27,12 +29,13 @@ def register(sub) -> None:
     p.add_argument("--relations", metavar="REL", help="relations file (t1 t2 x y z roll pitch yaw) for the metric")
     p.add_argument("--matcher", choices=("pl-icp", "hausdorff"), default="pl-icp", help="scan matcher (default pl-icp)")
     p.add_argument("--graph", action="store_true", help="add loop closures and optimise the pose graph")
-    p.add_argument("--mode", choices=("sequential", "pairwise"), default="sequential",
-                   help="scan to keyframe (default) or consecutive pairs, batched")
+    p.add_argument("--mode", choices=("sequential", "map", "pairwise"), default="sequential",
+                   help="scan to keyframe (default), scan to map (pl-icp; drift removed where the robot "
+                        "comes back) or consecutive pairs, batched")
     p.add_argument("--max-scans", type=int, metavar="N", help="use only the first N scans")
     p.add_argument("--map-radius", type=float, metavar="M",
-                   help="match each scan to a map view of the keyframes within M metres (scan-to-map) "
-                        "instead of the current keyframe")
+                   help="scan to map: keyframes of an earlier visit within M metres are a scan's map "
+                        "(default 3; implies --mode map)")
     p.add_argument("--out", metavar="DIR", required=True, help="output folder")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -2,9 +2,10 @@
 
 The pipeline of ``jfusion odometry``: read the log's front-laser messages (``FLASER`` or
 ``ROBOTLASER1``, whichever the log has more of), take the odometry stored with each scan as the
-motion prediction, match scan to keyframe (:func:`jfusion.registration.sequential_odometry`) or
-every consecutive pair (``mode="pairwise"``), optionally add loop closures and optimise the pose
-graph (:func:`jfusion.registration.pose_graph_slam`), and write
+motion prediction, match scan to keyframe (:func:`jfusion.registration.sequential_odometry`),
+scan to map (``mode="map"``: a local map of the last keyframes, and the map of an earlier visit
+where the robot comes back) or every consecutive pair (``mode="pairwise"``), optionally add loop
+closures and optimise the pose graph (:func:`jfusion.registration.pose_graph_slam`), and write
 
 * ``trajectory.txt`` — TUM format, ``t x y z qx qy qz qw`` (robot poses, z = 0, yaw quaternion);
 * ``trajectory.png`` — top view of the odometry and the estimate;
@@ -162,11 +163,12 @@ def run_odometry(
         relations: a relations file (Kümmerle et al.) for the metric, or ``None``.
         matcher: ``"pl-icp"`` or ``"hausdorff"``.
         graph: add loop closures and optimise the pose graph (PL-ICP keyframes; sequential mode).
-        mode: ``"sequential"`` (scan to keyframe) or ``"pairwise"`` (consecutive pairs, vmapped).
+        mode: ``"sequential"`` (scan to keyframe), ``"map"`` (scan to map, PL-ICP; drift
+            removed where the robot comes back) or ``"pairwise"`` (consecutive pairs, vmapped).
         max_scans: use only the first scans of the log.
-        map_radius: sequential PL-ICP matches each scan to a map view of the keyframes within
-            this radius (m), revisited places included (scan-to-map); ``None`` matches scan to
-            keyframe (see :func:`jfusion.registration.sequential_odometry`).
+        map_radius: scan-to-map mode: keyframes of an earlier visit within this radius (m) of a
+            scan are its map (default 3 m, see :func:`jfusion.registration.sequential_odometry`);
+            giving it selects ``mode="map"``.
         progress: progress bars.
 
     Returns:
@@ -187,8 +189,14 @@ def run_odometry(
 
     if matcher not in MATCHERS:
         raise InputError(f"matcher: expected one of {list(MATCHERS)}, got {matcher!r}")
-    if mode not in ("sequential", "pairwise"):
-        raise InputError(f"mode: expected 'sequential' or 'pairwise', got {mode!r}")
+    if map_radius is not None and mode == "sequential":
+        mode = "map"
+    if mode not in ("sequential", "map", "pairwise"):
+        raise InputError(f"mode: expected 'sequential', 'map' or 'pairwise', got {mode!r}")
+    if mode == "map" and matcher != "pl-icp":
+        raise InputError(f"mode 'map' (scan to map) needs the pl-icp matcher, got {matcher!r}")
+    if map_radius is not None and not (mode == "map" and map_radius > 0):
+        raise InputError(f"map_radius: a radius > 0 (m) of the scan-to-map mode, got {map_radius!r} with mode {mode!r}")
     if graph and (mode != "sequential" or matcher != "pl-icp"):
         raise InputError("--graph needs the sequential mode and the pl-icp matcher (loop closures are verified by PL-ICP)")
     if max_scans is not None and max_scans < 2:
@@ -224,12 +232,14 @@ def run_odometry(
         laser_poses = compose_poses(res.T)
         codes = np.asarray(res.result)
     else:
-        kw = {"map_radius": map_radius} if matcher == "pl-icp" else {}
+        kw = {"map_radius": 3.0 if map_radius is None else map_radius} if mode == "map" else {}
         seq = sequential_odometry(scans, init=init, method=matcher, progress=progress, **kw, **opts)
         laser_poses = seq.poses
         codes = seq.result
         extra["keyframes"] = int(seq.keyframes.shape[0])
         extra["unmatched_scans"] = int(np.sum(~seq.matched))
+        if mode == "map":
+            extra["revisited_scans"] = int(np.sum(seq.revisited))
     t_match = time.perf_counter() - t0
     title = f"{matcher} {mode}"
     pairs_per_s = (len(recs) - 1) / t_match if t_match > 0 else None

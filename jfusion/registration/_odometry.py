@@ -9,13 +9,16 @@
 * :func:`sequential_odometry` — each scan matched against the current *keyframe* (a past scan),
   with the odometry composed onto the last estimate as the initial guess; a new keyframe starts
   when the motion since the keyframe exceeds ``keyframe_distance``/``keyframe_angle`` or the match
-  degrades. Errors then accumulate only from keyframe to keyframe, not at every scan (the
-  scan-to-map idea with a one-scan map), for the best accuracy.
+  degrades. Errors then accumulate only from keyframe to keyframe, not at every scan. With
+  ``map_radius`` each scan is matched to a *map* instead: a virtual scan of the last keyframes
+  (the local map), and of the keyframes of an earlier visit where the robot comes back, which
+  removes the drift accumulated since (scan matching alone, no pose graph), for the best accuracy.
 
 Poses are ``T_world_laser`` as (x, y, θ) rows (m, rad), the first scan at the origin.
 
 Based on: the incremental scan-matching front ends of CSM (Censi) and kiss-icp (keyframe/local
-map registration with the motion prediction as initial guess).
+map registration with the motion prediction as initial guess); Hector SLAM (Kohlbrecher et al.,
+SSRR 2011: scan-to-map matching without a graph).
 """
 
 from __future__ import annotations
@@ -298,10 +301,13 @@ class SequentialOdometry(eqx.Module):
         keyframe_of: (N,) index (into ``keyframes``) of the keyframe each scan was matched to; a
             keyframe refers to the keyframe before it (itself for scan 0).
         relative: (N, 3) T_keyframe_scan of each scan (identity for scan 0).
-        covariance: (N, 3, 3) covariance of ``relative`` (from the matcher).
+        covariance: (N, 3, 3) covariance of ``relative`` (from the matcher; scan to map: of the
+            map match, the map taken as exact).
         fitness: (N,) fitness of each match (1 for scan 0).
         result: (N,) :class:`RESULTS` code of each match.
         matched: (N,) the match was used (``False``: the initial guess was kept).
+        revisited: (N,) scan-to-map mode: the pose was taken from the map of an earlier visit
+            (always ``False`` scan to keyframe).
     """
 
     poses: np.ndarray
@@ -312,6 +318,7 @@ class SequentialOdometry(eqx.Module):
     fitness: np.ndarray
     result: np.ndarray
     matched: np.ndarray
+    revisited: np.ndarray
 
 
 def _compose1(a, b):
@@ -320,30 +327,37 @@ def _compose1(a, b):
     return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], np.arctan2(np.sin(th), np.cos(th))])
 
 
-def render_scan(points, pose, *, n_beams: int, max_range: float = math.inf, dtype=None) -> LaserScan:
+def render_scan(
+    points, pose, *, n_beams: int, max_range: float = math.inf, depth_tolerance: float = 0.0, dtype=None
+) -> LaserScan:
     """A virtual full-circle scan of a 2D point map seen from ``pose`` (host side, NumPy).
 
     Each map point p (world frame) is moved into the frame of ``pose`` = T_world_v,
-    q = T⁻¹ p, and binned by its bearing into ``n_beams`` bins of 2π/``n_beams`` starting at −π;
-    a bin keeps the nearest point (a z-buffer: what a scanner at ``pose`` would see first) as its
-    range, at the bin's centre bearing. Bins without a point are invalid.
+    q = T⁻¹ p, and binned by its bearing into ``n_beams`` bins of 2π/``n_beams`` starting at −π.
+    A bin sees its nearest point first (a z-buffer): its range is r_min, or with
+    ``depth_tolerance`` δ > 0 the mean of the ranges in [r_min, r_min + δ] — the same surface
+    seen by several scans of a map, averaged instead of biased towards the sensor by their
+    noise. The range is placed at the bin's centre bearing; bins without a point are invalid.
 
     Args:
         points: (M, 2) map points (m, world frame).
         pose: ``(x, y, θ)`` of the virtual scanner in the world frame.
         n_beams: bins over the full circle.
         max_range: points farther than this are left out (m).
+        depth_tolerance: δ (m, ≥ 0); 0 keeps the nearest point only.
         dtype: float dtype of the scan (default float32 unless JAX runs in x64).
 
     Returns:
         a single :class:`LaserScan` with ``angle_min = −π + π/n_beams``.
 
     Raises:
-        InputError: bad shapes or ``n_beams < 8``.
+        InputError: bad shapes, ``n_beams < 8`` or a negative ``depth_tolerance``.
     """
     P = np.asarray(points, np.float64).reshape(-1, 2) if np.size(points) else np.zeros((0, 2))
     if not (isinstance(n_beams, int) and n_beams >= 8):
         raise InputError(f"n_beams: expected an int >= 8, got {n_beams!r}")
+    if not depth_tolerance >= 0:
+        raise InputError(f"depth_tolerance: must be >= 0, got {depth_tolerance!r}")
     x, y, th = (float(v) for v in np.asarray(pose, np.float64).reshape(3))
     c, s = math.cos(th), math.sin(th)
     dx, dy = P[:, 0] - x, P[:, 1] - y
@@ -352,8 +366,14 @@ def render_scan(points, pose, *, n_beams: int, max_range: float = math.inf, dtyp
     inc = 2.0 * math.pi / n_beams
     k = np.floor((np.arctan2(qy, qx) + math.pi) / inc).astype(np.int64) % n_beams
     use = (r > 1e-3) & (r <= max_range)
+    k, r = k[use], r[use]
     ranges = np.full(n_beams, np.inf)
-    np.minimum.at(ranges, k[use], r[use])
+    np.minimum.at(ranges, k, r)
+    if depth_tolerance > 0 and r.size:
+        near = r <= ranges[k] + depth_tolerance
+        total = np.bincount(k[near], r[near], minlength=n_beams)
+        count = np.bincount(k[near], minlength=n_beams)
+        ranges = np.where(count > 0, total / np.maximum(count, 1), np.inf)
     valid = np.isfinite(ranges)
     dt = jnp.result_type(float) if dtype is None else dtype
     return LaserScan(
@@ -371,6 +391,16 @@ def _world_points(scan: LaserScan, pose) -> np.ndarray:
     return np.stack([pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]], axis=-1)
 
 
+_FAILED = (RESULTS.empty_input, RESULTS.no_overlap)
+_MAP_DEPTH_TOLERANCE = 0.05  # m: map points this close behind the nearest are the same surface
+_REVISIT_MIN_KEYFRAMES = 3  # an earlier visit must cover the view with at least this many keyframes
+_RESTART_CORRECTION = (0.05, 0.01)  # (m, rad): a revisit correction beyond this restarts the local map
+
+
+def _within(T: np.ndarray, limit: tuple[float, float] | None) -> bool:
+    return limit is None or bool(np.hypot(T[0], T[1]) <= limit[0] and abs(T[2]) <= limit[1])
+
+
 def sequential_odometry(
     scans: LaserScan,
     *,
@@ -380,9 +410,12 @@ def sequential_odometry(
     keyframe_angle: float = 0.25,
     min_fitness: float = 0.5,
     map_radius: float | None = None,
-    map_keyframes: int = 24,
+    map_keyframes: int = 16,
     map_beams: int | None = None,
-    map_min_fitness: float = 0.6,
+    map_min_fitness: float = 0.7,
+    revisit_age: int | None = 100,
+    max_correction: tuple[float, float] = (0.03, 0.15),
+    max_revisit_correction: tuple[float, float] = (1.0, 0.15),
     progress: bool = False,
     **options,
 ) -> SequentialOdometry:
@@ -395,16 +428,33 @@ def sequential_odometry(
     keyframe no longer covers the view). A match that fails (``empty_input``/``no_overlap``, or
     fitness below ``min_fitness`` against a fresh keyframe) keeps the prediction.
 
-    **Scan to map** (``map_radius`` in m, PL-ICP only): the map is every keyframe's points at the
-    keyframe's estimated pose. Scan i is predicted at P_i⁻ = P_{i−1} · Δ_{i−1,i}, the (at most
-    ``map_keyframes``) keyframes within ``map_radius`` of it — recent ones and any earlier visit
-    of the place — are rendered into a virtual full-circle scan at P_i⁻ (:func:`render_scan`,
-    ``map_beams`` bins, default twice the scan's angular resolution), and scan i is matched to
-    it from the identity. Revisited places are thus matched against the map built on the first
-    visit (the incremental "scan matching" of Kümmerle et al. 2009), so drift stops growing
-    where the robot has been before. A map match with fitness below ``map_min_fitness`` or a
-    failed code falls back to the scan-to-keyframe match above. Keyframes follow the same rule;
-    ``relative`` is then T_k⁻¹ P_i for the keyframe k of scan i.
+    **Scan to map** (``map_radius`` in m, PL-ICP only; Hector-style matching to the map, no
+    pose graph). Scan i is predicted at P_i⁻ = P_{i−1} · Δ_{i−1,i}.
+
+    1. *Local map*: the last ``map_keyframes`` keyframes' points at their estimated poses are
+       rendered into a virtual full-circle scan at P_i⁻ (:func:`render_scan`, ``map_beams`` bins,
+       default twice the scan's angular resolution; one surface seen by several keyframes is
+       averaged) and scan i is matched to it from the identity: P_i = P_i⁻ · T. Errors then
+       grow from window to window rather than from scan to scan. A failed match, fitness below
+       ``min_fitness`` or a correction T beyond ``max_correction`` = (m, rad) falls back to the
+       scan-to-keyframe match (same gate), then to P_i⁻. The gate is tight in translation (3 cm:
+       wheel odometry is that good over one step) because in a corridor the map's few features
+       along it can hold the pose back scan after scan, a few cm each time, while the odometry
+       moves on; not in heading (8.6°), where the odometry of a fast turn can lag by 5°.
+    2. *Revisit*: the keyframes at least ``revisit_age`` keyframes old within ``map_radius`` of
+       P_i (the nearest ``map_keyframes``) — the map of an earlier visit — are rendered at P_i and
+       scan i is matched to them with twice the correspondence distance. When that match is as
+       good as the local one (fitness ≥ max(``map_min_fitness``, local − 0.05)) and its
+       correction is within ``max_revisit_correction``, the pose is taken from the old map: the
+       drift accumulated since the earlier visit is removed at once. The local map then restarts
+       with the keyframes made from there on (the latest keyframe alone until the next one), so
+       that the drifted keyframes do not pull the pose back. While the robot stays on the old
+       map the revisit match is tried first from P_i⁻ (one match per scan; ``max_correction``
+       gates it there).
+       ``revisit_age=None`` turns revisits off (local map only).
+
+    New keyframes follow the scan-to-keyframe rule; ``relative`` is then T_k⁻¹ P_i for the
+    latest keyframe k.
 
     Args:
         scans: (N, B) scans in time order.
@@ -414,11 +464,15 @@ def sequential_odometry(
         keyframe_distance: keyframe spacing in translation (m, > 0).
         keyframe_angle: keyframe spacing in heading (rad, > 0).
         min_fitness: match quality below which a new keyframe starts (0–1).
-        map_radius: scan-to-map mode: radius (m) of the keyframes rendered into the map view;
-            ``None`` for scan-to-keyframe.
-        map_keyframes: at most this many keyframes in a map view (the nearest).
+        map_radius: scan-to-map mode: radius (m) within which earlier keyframes count as a
+            revisit; ``None`` for scan-to-keyframe.
+        map_keyframes: keyframes in the local map, and at most this many in a revisit view (≥ 1).
         map_beams: bins of the virtual map scan over 360° (≥ 8).
-        map_min_fitness: map matches below this fitness fall back to the keyframe match (0–1).
+        map_min_fitness: least fitness of a revisit match (0–1).
+        revisit_age: keyframes between a visit and the earliest revisit (≥ 1), ``None``: off.
+        max_correction: (m, rad) largest disagreement of a map or keyframe match with the
+            one-step prediction (only with an ``init``).
+        max_revisit_correction: (m, rad) largest correction of a revisit match.
         progress: show a tqdm progress bar.
         **options: matcher options, as for :func:`match_scans`.
 
@@ -441,6 +495,10 @@ def sequential_odometry(
             raise InputError(f"map_radius: scan-to-map matching needs method='pl-icp', got {method!r}")
         if not (map_radius > 0 and map_keyframes >= 1 and 0 <= map_min_fitness <= 1):
             raise InputError("map_radius must be > 0, map_keyframes >= 1 and map_min_fitness in [0, 1]")
+        if revisit_age is not None and not (isinstance(revisit_age, int) and revisit_age >= 1):
+            raise InputError(f"revisit_age: expected an int >= 1 or None, got {revisit_age!r}")
+        if not (min(max_correction) > 0 and min(max_revisit_correction) > 0):
+            raise InputError("max_correction/max_revisit_correction: expected (m > 0, rad > 0)")
     dtype = scans.ranges.dtype
     delta = np.asarray(_init_params(init, (n - 1,), dtype), dtype=np.float64)
     opts = dict(options)
@@ -459,6 +517,31 @@ def sequential_odometry(
             res = _hausdorff_batch(a, b, jnp.asarray(guess[None], dtype), dict(opts))
             return jax.device_get(jax.tree.map(lambda v: v[0], res))
 
+    poses = np.zeros((n, 3))
+    rel = np.zeros((n, 3))
+    cov = np.zeros((n, 3, 3))
+    fit = np.ones(n)
+    code = np.zeros(n, np.int32)
+    matched = np.ones(n, bool)
+    revisited = np.zeros(n, bool)
+    kf_of = np.zeros(n, np.int64)
+    keyframes = [0]
+    kf_points: list[np.ndarray] = []
+
+    def add_keyframe(i: int) -> None:
+        keyframes.append(i)
+        if map_radius is not None:
+            kf_points.append(_world_points(_take(host, i), poses[i]))
+
+    def keyframe_match(k: int, i: int, guess: np.ndarray, gate: tuple[float, float] | None):
+        """Match scan i to scan k from ``guess``: (T_k_i, result, accepted)."""
+        res = match(k, i, guess)
+        T = _xyt(res.T)
+        ok = int(res.result) not in _FAILED and float(res.fitness) >= min_fitness
+        if ok:
+            ok = _within(relative_poses(guess[None], T[None])[0], gate)
+        return T, res, ok
+
     if map_radius is not None:
         inc = abs(float(np.asarray(host.angle_increment).reshape(-1)[0]))
         nb = int(map_beams) if map_beams is not None else int(round(4.0 * math.pi / inc))
@@ -467,77 +550,87 @@ def sequential_odometry(
         cfg_map = dataclasses.replace(
             cfg, window=int(math.ceil(cfg.window * ratio)), normal_window=int(math.ceil(cfg.normal_window * ratio))
         )
+        cfg_revisit = dataclasses.replace(cfg_map, max_correspondence_distance=2.0 * cfg.max_correspondence_distance)
         zero = np.zeros(3, dtype)
-        kf_points: list[np.ndarray] = []
-
-        def match_map(i: int, pred: np.ndarray):
-            kp = poses[np.asarray(keyframes)]
-            d = np.hypot(kp[:, 0] - pred[0], kp[:, 1] - pred[1])
-            near = np.flatnonzero(d <= map_radius)
-            near = near[np.argsort(d[near])[:map_keyframes]]
-            if near.size == 0:
-                return None
-            view = render_scan(np.concatenate([kf_points[q] for q in near]), pred, n_beams=nb, dtype=dtype)
-            return jax.device_get(_plicp_one(view, _take(host, i), zero, cfg_map))
-
-    poses = np.zeros((n, 3))
-    rel = np.zeros((n, 3))
-    cov = np.zeros((n, 3, 3))
-    fit = np.ones(n)
-    code = np.zeros(n, np.int32)
-    matched = np.ones(n, bool)
-    kf_of = np.zeros(n, np.int64)
-    keyframes = [0]
-    if map_radius is not None:
         kf_points.append(_world_points(_take(host, 0), poses[0]))
+        local_start = 0  # first keyframe of the local map
+
+        def map_match(ids, pose: np.ndarray, i: int, config: PLICPConfig):
+            view = render_scan(
+                np.concatenate([kf_points[q] for q in ids]), pose, n_beams=nb, depth_tolerance=_MAP_DEPTH_TOLERANCE, dtype=dtype
+            )
+            return jax.device_get(_plicp_one(view, _take(host, i), zero, config))
+
+        def revisit(pose: np.ndarray, i: int, least: float, limit: tuple[float, float]):
+            """The pose of scan i on the map of an earlier visit near ``pose``, or None."""
+            if revisit_age is None or len(keyframes) <= revisit_age:
+                return None
+            kp = poses[np.asarray(keyframes[: len(keyframes) - revisit_age])]
+            d = np.hypot(kp[:, 0] - pose[0], kp[:, 1] - pose[1])
+            old = np.flatnonzero(d <= map_radius)
+            if old.size < _REVISIT_MIN_KEYFRAMES:
+                return None
+            res = map_match(old[np.argsort(d[old])[:map_keyframes]], pose, i, cfg_revisit)
+            T = _xyt(res.T)
+            if int(res.result) in _FAILED or float(res.fitness) < max(map_min_fitness, least):
+                return None
+            if not _within(T, limit):
+                return None
+            return _compose1(pose, T), T, res
+
+    gate = max_correction if init is not None else None  # a constant-position guess is no prediction
     k = 0
     T_k_prev = np.zeros(3)
-    failed = (RESULTS.empty_input, RESULTS.no_overlap)
-    with _progress(n - 1, progress, f"{method} {'map' if map_radius is not None else 'keyframes'}") as bar:
+    desc = f"{method} {'map' if map_radius is not None else 'keyframes'}"
+    with _progress(n - 1, progress, desc) as bar:
         for i in range(1, n):
             guess = _compose1(T_k_prev, delta[i - 1])
-            done = False
+            restart = False
             if map_radius is not None:
                 pred = _compose1(poses[i - 1], delta[i - 1])
-                res = match_map(i, pred)
-                if res is not None and int(res.result) not in failed and float(res.fitness) >= map_min_fitness:
-                    P_i = _compose1(pred, _xyt(res.T))
-                    T = relative_poses(poses[k][None], P_i[None])[0]
-                    f, c, done = float(res.fitness), int(res.result), True
-            if not done:
-                res = match(k, i, guess)
-                T = _xyt(res.T)
-                f = float(res.fitness)
-                c = int(res.result)
-                ok = c not in failed and f >= min_fitness
+                hit = revisit(pred, i, map_min_fitness, gate) if revisited[i - 1] else None
+                if hit is None:
+                    ids = range(max(local_start, len(keyframes) - map_keyframes), len(keyframes)) or [len(keyframes) - 1]
+                    res = map_match(ids, pred, i, cfg_map)
+                    T = _xyt(res.T)
+                    ok = int(res.result) not in _FAILED and float(res.fitness) >= min_fitness and _within(T, gate)
+                    if ok:
+                        P_i = _compose1(pred, T)
+                    else:
+                        T, res, ok = keyframe_match(k, i, guess, gate)
+                        P_i = _compose1(poses[k], T if ok else guess)
+                    matched[i] = ok
+                    if ok:
+                        hit = revisit(P_i, i, float(res.fitness) - 0.05, max_revisit_correction)
+                if hit is not None:
+                    P_i, T_fix, res = hit
+                    revisited[i] = True
+                    restart = not _within(T_fix, _RESTART_CORRECTION)
+                T = relative_poses(poses[k][None], P_i[None])[0]
+            else:
+                T, res, ok = keyframe_match(k, i, guess, None)
                 if not ok and k != i - 1:
                     # the keyframe no longer covers the view: restart from the previous scan
-                    keyframes.append(i - 1)
-                    if map_radius is not None:
-                        kf_points.append(_world_points(_take(host, i - 1), poses[i - 1]))
+                    add_keyframe(i - 1)
                     k = i - 1
                     guess = delta[i - 1]
-                    res = match(k, i, guess)
-                    T = _xyt(res.T)
-                    f = float(res.fitness)
-                    c = int(res.result)
-                    ok = c not in failed and f >= min_fitness
+                    T, res, ok = keyframe_match(k, i, guess, None)
                 if not ok:
                     T = guess
                     matched[i] = False
             kf_of[i] = len(keyframes) - 1
             rel[i] = T
             cov[i] = np.asarray(res.covariance)
-            fit[i] = f
-            code[i] = c
+            fit[i] = float(res.fitness)
+            code[i] = int(res.result)
             poses[i] = _compose1(poses[k], T)
             T_k_prev = T
             moved = max(np.hypot(T[0], T[1]), np.hypot(guess[0], guess[1]))
             turned = max(abs(T[2]), abs(guess[2]))
+            if restart:  # the local map restarts with the keyframes made from here on
+                local_start = len(keyframes)
             if moved > keyframe_distance or turned > keyframe_angle:
-                keyframes.append(i)
-                if map_radius is not None:
-                    kf_points.append(_world_points(_take(host, i), poses[i]))
+                add_keyframe(i)
                 k = i
                 T_k_prev = np.zeros(3)
             bar.update(1)
@@ -550,4 +643,5 @@ def sequential_odometry(
         fitness=fit,
         result=code,
         matched=matched,
+        revisited=revisited,
     )
