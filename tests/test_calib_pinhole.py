@@ -1,5 +1,6 @@
 """Pinhole calibration: model vs OpenCV, Zhang init, Schur solver vs dense, truth recovery, agreement
-with cv2.calibrateCamera, degenerate input, robust losses, batching and covariance coverage."""
+with cv2.calibrateCamera, the closed-form default solver against the autodiff one, degenerate input,
+robust losses, batching (per problem against cv2) and covariance coverage."""
 
 import cv2
 import jax
@@ -16,6 +17,7 @@ from jfusion.calib import (
     calibrate_pinhole,
     calibrate_pinhole_batch,
     default_sim_camera,
+    default_solver,
     homography_dlt,
     normal_blocks,
     project_opencv,
@@ -140,12 +142,24 @@ def test_agrees_with_opencv(problem, result):
     assert np.all(z < 3.0), z
 
 
+def test_autodiff_solver_gives_same_answer(problem, result):
+    # the generic path (optx.LevenbergMarquardt + SchurLeastSquares on autodiff Jacobians, used with
+    # robust losses) against the default closed-form solver
+    _, obj, img, _ = problem
+    generic = calibrate_pinhole(obj, img, image_size=(640, 480), solver=default_solver(jnp.float64))
+    sd = np.asarray(result.stddev)
+    assert np.all(np.abs(np.asarray(result.params) - np.asarray(generic.params)) < 1e-3 * sd)
+    np.testing.assert_allclose(float(result.rms_px), float(generic.rms_px), rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(result.covariance), np.asarray(generic.covariance), rtol=1e-3)
+
+
 @pytest.mark.slow
 def test_dense_optimistix_solver_gives_same_answer(problem, result):
     _, obj, img, _ = problem
     dense = optx.LevenbergMarquardt(1e-7, 1e-7, linear_solver=lx.Normal(lx.Cholesky()))
     r2 = calibrate_pinhole(obj, img, image_size=(640, 480), solver=dense)
-    np.testing.assert_allclose(np.asarray(r2.params), np.asarray(result.params), rtol=1e-5, atol=1e-7)
+    # equal within the solvers' tolerances, measured in units of the parameter uncertainty
+    assert np.all(np.abs(np.asarray(r2.params) - np.asarray(result.params)) < 1e-3 * np.asarray(result.stddev))
 
 
 def test_too_few_views(problem):
@@ -230,12 +244,19 @@ def _mc_coverage(obj, clean, key, n):
     return res, noisy, d2
 
 
-def test_batch_matches_single_and_covariance_covers(batch_truth):
+def test_batch_matches_single_opencv_and_covariance_covers(batch_truth):
     obj, clean = batch_truth
     res, noisy, d2 = _mc_coverage(obj, clean, jax.random.PRNGKey(11), 64)
     single = calibrate_pinhole(obj, noisy[5], image_size=(640, 480))
     np.testing.assert_allclose(np.asarray(res.params[5]), np.asarray(single.params), rtol=1e-6, atol=1e-8)
     assert bool(jnp.all(res.converged))
+    assert int(np.max(np.asarray(res.num_steps))) <= 10
+    # the vmapped batch (default mode) gives cv2.calibrateCamera's RMS and parameters per problem
+    for b in range(0, 64, 8):
+        rms_cv, p_cv = _cv2_calibrate(obj, noisy[b])
+        assert abs(float(res.rms_px[b]) - rms_cv) < 1e-4, (b, float(res.rms_px[b]), rms_cv)
+        z = np.abs(p_cv - np.asarray(res.params[b])) / np.asarray(res.stddev[b])
+        assert np.all(z < 0.05), (b, z)
     cover = float(np.mean(d2 < CHI2_9_95))
     # 64 trials: binomial std 2.7 % about 95 %
     assert 0.85 <= cover <= 1.0, cover

@@ -1,8 +1,10 @@
-"""Calibration benchmark: a 20-view 9×6 pinhole problem, jfusion (optimistix LM + Schur-complement
-linear solver) against ``cv2.calibrateCamera`` (default flags), a dense optimistix LM, and
-``scipy.optimize.least_squares(method="lm")`` on the same residuals; single problem and a batch of 64
-(one compiled call, ``lax.map`` or ``vmap`` over the problems, against a Python loop of
-cv2.calibrateCamera)."""
+"""Calibration benchmark: a 20-view 9×6 pinhole problem, jfusion (default: optimistix
+``ArrowLevenbergMarquardt`` on closed-form normal equations; also optimistix LM with the
+Schur-complement linear solver on autodiff Jacobians, and a dense optimistix LM) against
+``cv2.calibrateCamera`` (default flags) and ``scipy.optimize.least_squares(method="lm")`` on the same
+residuals; single problem and a batch of 64 independent problems (one compiled call, ``vmap`` or
+``lax.map`` over the problems, against a Python loop of cv2.calibrateCamera), reporting the time after
+compile, LM steps and the final RMS against cv2's per problem."""
 
 from __future__ import annotations
 
@@ -42,14 +44,21 @@ def run(*, quick: bool) -> list[Row]:
     rms_cv = _cv2_calibrate(obj, img, size)[0]
     t_cv = time_ms(lambda: _cv2_calibrate(obj, img, size), repeats=repeats)
 
-    # jfusion, Schur LM (compile timed separately)
+    # jfusion default: optimistix solver on closed-form normal equations (compile timed separately)
     t0 = time.perf_counter()
     raw = jax.block_until_ready(P._core_jit(obj3, img_j, mask, W, H, None, solver, 100))
     compile_ms = (time.perf_counter() - t0) * 1e3
     t_j = time_ms(lambda: P._core_jit(obj3, img_j, mask, W, H, None, solver, 100), repeats=repeats)
-    rows.append(Row("calib pinhole (optx LM + Schur)", "20 views × 54 corners", t_j, "cv2.calibrateCamera", t_cv,
+    rows.append(Row("calib pinhole (optx closed-form LM + Schur)", "20 views × 54 corners", t_j, "cv2.calibrateCamera", t_cv,
                     error=float(raw["rms"]) - rms_cv,
-                    notes=f"RMS {float(raw['rms']):.4f} px vs cv2 {rms_cv:.4f}; {int(raw['steps'])} LM steps; compile {compile_ms:.0f} ms"))
+                    notes=f"RMS {float(raw['rms']):.4f} px vs cv2 {rms_cv:.4f}; {int(raw['steps'])} LM steps; {img_j.dtype}; compile {compile_ms:.0f} ms"))
+
+    # optimistix LM + Schur-complement linear solver on autodiff Jacobians (the generic path)
+    generic = P.default_solver(img_j.dtype)
+    raw_g = jax.block_until_ready(P._core_jit(obj3, img_j, mask, W, H, None, generic, 100))
+    t_g = time_ms(lambda: P._core_jit(obj3, img_j, mask, W, H, None, generic, 100), repeats=repeats)
+    rows.append(Row("calib pinhole (optx LM + SchurLeastSquares, autodiff)", "20 views × 54 corners", t_g, "cv2.calibrateCamera", t_cv,
+                    error=float(raw_g["rms"]) - rms_cv, notes=f"{int(raw_g['steps'])} LM steps"))
 
     # dense optimistix LM on the same residuals
     dense = optx.LevenbergMarquardt(1e-7, 1e-7, linear_solver=lx.Normal(lx.Cholesky()))
@@ -73,16 +82,22 @@ def run(*, quick: bool) -> list[Row]:
     rows.append(Row("calib pinhole scipy lm (same residuals)", "20 views × 54 corners", t_j, "scipy least_squares lm", t_sp,
                     error=rms_sp - float(raw["rms"]), notes=f"scipy RMS {rms_sp:.4f} px, {out.nfev} evaluations"))
 
-    # batch of 64: one vmapped call vs a loop of cv2.calibrateCamera
-    B = 16 if quick else 64
+    # batch of 64: one compiled call (vmap or lax.map over the problems) vs a Python loop of cv2.calibrateCamera
+    B = 64
     noisy = np.asarray(views.clean_points)[None] + 0.3 * np.asarray(jax.random.normal(jax.random.PRNGKey(1), (B,) + img.shape))
     obj3b, img_b, mask_b, *_ = P._prepare(obj, noisy, None, size, None, True)
+    rms_loop = np.array([_cv2_calibrate(obj, noisy[b], size)[0] for b in range(B)])
     t_loop = time_ms(lambda: [_cv2_calibrate(obj, noisy[b], size) for b in range(B)], repeats=max(3, repeats // 4))
-    for mode in ("map", "vmap"):
+    for mode in ("vmap", "map"):
+        t0 = time.perf_counter()
         raw_b = jax.block_until_ready(P._core_batch_jit(obj3b, img_b, mask_b, W, H, None, solver, 100, mode))
+        compile_b = (time.perf_counter() - t0) * 1e3
         t_b = time_ms(lambda: P._core_batch_jit(obj3b, img_b, mask_b, W, H, None, solver, 100, mode), repeats=max(3, repeats // 4))
         steps = np.asarray(raw_b["steps"])
+        d_rms = np.asarray(raw_b["rms"]) - rms_loop
         rows.append(Row(f"calib pinhole batch of {B} ({'lax.map' if mode == 'map' else 'vmap'})", f"{B} × 20 views × 54 corners", t_b,
-                        f"loop of {B} cv2.calibrateCamera", t_loop,
-                        notes=f"{t_b / B:.2f} ms per problem; LM steps mean {steps.mean():.1f}, max {steps.max()}"))
+                        f"loop of {B} cv2.calibrateCamera", t_loop, error=float(np.max(np.abs(d_rms))),
+                        notes=f"{t_b / B:.2f} ms per problem; LM steps mean {steps.mean():.1f}, max {steps.max()}; "
+                              f"RMS mean {np.asarray(raw_b['rms']).mean():.4f} px (cv2 {rms_loop.mean():.4f}), max |ΔRMS| {np.max(np.abs(d_rms)):.1e}; "
+                              f"compile {compile_b:.0f} ms"))
     return rows

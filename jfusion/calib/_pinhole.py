@@ -14,9 +14,14 @@ Pipeline (``calibrate_pinhole``):
 
        r_vj = π(θ, R_v X_j + t_v) − u_vj,
 
-   with ``optimistix.LevenbergMarquardt`` whose linear solver is :class:`SchurLeastSquares`: the
-   Jacobian has the arrow structure [J_θ | blockdiag(J_p,v)], so each LM step costs 9 + 6 forward
-   Jacobian–vector products and a 9×9 Schur-complement solve instead of a dense (9 + 6V)² one.
+   with an optimistix solver. By default (no robust loss) that is :class:`ArrowLevenbergMarquardt`
+   on the closed-form normal equations (``_batched``: hand-derived Jacobians, the blocks
+   U = Σ J_θᵀJ_θ, W_v = J_θᵀJ_p,v, V_v = J_p,vᵀJ_p,v from one 16 × 16 Gram product per view, a
+   9 × 9 Schur-complement step, small solves as array operations), which stays cheap under
+   ``vmap``; with a loss, or for any other solver passed in, ``optimistix.LevenbergMarquardt``
+   (:func:`default_solver`) on autodiff Jacobians with :class:`SchurLeastSquares`, whose arrow
+   structure [J_θ | blockdiag(J_p,v)] costs 9 + 6 forward Jacobian–vector products and a 9×9
+   Schur-complement solve per step instead of a dense (9 + 6V)² one.
 3. **Covariance** of θ and of the poses from the Gauss–Newton normal matrix at the solution scaled by
    the residual variance (``_covariance``).
 
@@ -41,6 +46,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ..cameras import PinholeCamera
 from ..errors import DegenerateError, InputError, ShapeError, check_array
+from ._batched import ArrowLevenbergMarquardt, PinholeNormalEquations, arrow_covariance, pinhole_point_residuals
 from ._covariance import SchurLeastSquares, arrow_residuals, normal_blocks, residual_variance, schur_covariance
 from ..losses import AbstractLoss, apply_loss
 
@@ -62,8 +68,9 @@ PINHOLE_PARAMS = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 
 
 def default_solver(dtype) -> optx.LevenbergMarquardt:
-    """``optx.LevenbergMarquardt`` with the Schur-complement linear solver; tolerances 1e-7 (float64)
-    or 1e-5 (float32)
+    """``optx.LevenbergMarquardt`` with the Schur-complement linear solver on autodiff Jacobians (the
+    pinhole refinement with a robust loss; the omnidirectional and joint calibrations); tolerances
+    1e-7 (float64) or 1e-5 (float32)
     (relative and absolute, on the parameters and residuals: well below the noise of any detector)."""
     tol = 1e-7 if jnp.dtype(dtype) == jnp.float64 else 1e-5
     return optx.LevenbergMarquardt(rtol=tol, atol=tol, linear_solver=SchurLeastSquares())
@@ -305,36 +312,53 @@ class PinholeCalibration(eqx.Module):
         return jnp.sqrt(jnp.diagonal(self.covariance, axis1=-2, axis2=-1))
 
 
+def _closed_form_solver(dtype, *, width: int, height: int) -> ArrowLevenbergMarquardt:
+    """The default refinement without a robust loss: :class:`ArrowLevenbergMarquardt` on the
+    closed-form normal equations, tolerances 1e-7 (float64) or 1e-5 (float32)."""
+    tol = 1e-7 if jnp.dtype(dtype) == jnp.float64 else 1e-5
+    return ArrowLevenbergMarquardt(rtol=tol, atol=tol, normal_equations=PinholeNormalEquations(float(max(width, height))))
+
+
+def _summary(r2_view, npts, sigma2, cov):
+    rms = jnp.sqrt(jnp.sum(r2_view) / jnp.maximum(jnp.sum(npts), 1))
+    view_rms = jnp.sqrt(r2_view / jnp.maximum(npts, 1))
+    return dict(cov_t=cov[0], cov_p=cov[1], rms=rms, view_rms=view_rms, sigma=jnp.sqrt(sigma2))
+
+
 def _core(obj3, img, mask, *, width, height, loss, solver, max_steps):
-    """Traceable calibration of one problem (vmappable)."""
+    """Traceable calibration of one problem (vmappable). With an :class:`ArrowLevenbergMarquardt`
+    solver the refinement and the covariance use the closed-form normal equations (no robust loss);
+    any other optimistix solver runs on the autodiff residuals :func:`pinhole_residuals`."""
     dt = img.dtype
     k, poses0, used_zhang = zhang_init(obj3[:, :2], img, mask, width=width, height=height)
     theta0 = jnp.concatenate([k, jnp.zeros(5, dt)])
-    fn = lambda y, a: pinhole_residuals(y, a, width=width, height=height, loss=loss)  # noqa: E731
-    sol = optx.least_squares(fn, solver, (theta0, poses0), args=(obj3, img, mask), max_steps=max_steps, throw=False)
-    theta, poses = sol.value
-    r_plain = pinhole_residuals((theta, poses), (obj3, img, mask), width=width, height=height, loss=None)
+    args = (obj3, img, mask)
     npts = jnp.sum(mask, axis=1)
-    e2 = jnp.sum(r_plain**2, axis=1)
-    rms = jnp.sqrt(jnp.sum(e2) / jnp.maximum(jnp.sum(npts), 1))
-    view_rms = jnp.sqrt(e2 / jnp.maximum(npts, 1))
     n_par = 9 + 6 * jnp.sum(npts > 0)
     m = 2 * jnp.sum(npts)
-    r_used = fn((theta, poses), (obj3, img, mask))
-    s2 = residual_variance(r_used, n_par, m)
-    blocks = normal_blocks(fn, (theta, poses), (obj3, img, mask))
-    cov_t, cov_p = schur_covariance(blocks, s2)
+    if isinstance(solver, ArrowLevenbergMarquardt):
+        if loss is not None:
+            raise InputError("calibrate_pinhole: ArrowLevenbergMarquardt solves plain least squares; pass loss=None")
+        s = float(max(width, height))
+        fn = lambda y, a: pinhole_point_residuals(y, a, scale=s)  # noqa: E731
+        sol = optx.least_squares(fn, solver, (theta0, poses0), args=args, max_steps=max_steps, throw=False)
+        sys = PinholeNormalEquations(s)(sol.value, args)
+        s2 = jnp.sum(sys.view_sq) / jnp.maximum(m - n_par, 1)
+        out = _summary(sys.view_sq, npts, s2, arrow_covariance(sys, s2))
+    else:
+        fn = lambda y, a: pinhole_residuals(y, a, width=width, height=height, loss=loss)  # noqa: E731
+        sol = optx.least_squares(fn, solver, (theta0, poses0), args=args, max_steps=max_steps, throw=False)
+        r_plain = pinhole_residuals(sol.value, args, width=width, height=height, loss=None)
+        s2 = residual_variance(fn(sol.value, args), n_par, m)
+        out = _summary(jnp.sum(r_plain**2, axis=1), npts, s2, schur_covariance(normal_blocks(fn, sol.value, args), s2))
+    theta, poses = sol.value
     return dict(
         theta=theta,
         poses=poses,
-        cov_t=cov_t,
-        cov_p=cov_p,
-        rms=rms,
-        view_rms=view_rms,
-        sigma=jnp.sqrt(s2),
         steps=sol.stats["num_steps"],
         converged=sol.result == optx.RESULTS.successful,
         used_zhang=used_zhang,
+        **out,
     )
 
 
@@ -444,17 +468,18 @@ def _core_jit(obj3, img, mask, width, height, loss, solver, max_steps):
 
 
 @eqx.filter_jit
-def _core_batch_jit(obj3, img, mask, width, height, loss, solver, max_steps, mode="map"):
+def _core_batch_jit(obj3, img, mask, width, height, loss, solver, max_steps, mode="vmap"):
     f = lambda i, m: _core(obj3, i, m, width=width, height=height, loss=loss, solver=solver, max_steps=max_steps)  # noqa: E731
     if mode == "vmap":
         return jax.vmap(f)(img, mask)
     return jax.lax.map(lambda a: f(*a), (img, mask))
 
 
-def _prepare(object_points, image_points, mask, image_size, solver, batched):
+def _prepare(object_points, image_points, mask, image_size, solver, batched, loss=None):
     obj, img, mask, width, height, L = _check_inputs(object_points, image_points, mask, image_size, batched)
     dt = jnp.asarray(0.0).dtype
-    solver = default_solver(dt) if solver is None else solver
+    if solver is None:
+        solver = _closed_form_solver(dt, width=width, height=height) if loss is None else default_solver(dt)
     obj3 = jnp.asarray(obj / L, dtype=dt)
     return obj3, jnp.asarray(img, dtype=dt), jnp.asarray(mask), width, height, L, solver
 
@@ -479,8 +504,10 @@ def calibrate_pinhole(
         mask: (V, N) bool, which points were observed (default: all).
         loss: robust loss applied to each point's 2D reprojection error (default: least squares).
         solver: an optimistix least-squares solver for the refinement; default
-            :func:`default_solver` (LM with the Schur-complement linear solver). Any optimistix
-            solver works on the same residuals, e.g. a dense
+            :class:`ArrowLevenbergMarquardt` on the closed-form normal equations (tolerances 1e-7
+            in float64, 1e-5 in float32), or :func:`default_solver` (LM with the
+            Schur-complement linear solver on autodiff Jacobians) when ``loss`` is given. Any
+            optimistix solver works on the same residuals, e.g. a dense
             ``optx.LevenbergMarquardt(..., linear_solver=lx.Normal(lx.Cholesky()))``.
         max_steps: LM step limit.
         check: raise :class:`DegenerateError` when the focal length is not observable.
@@ -499,7 +526,7 @@ def calibrate_pinhole(
         ...                         image_size=det.image_size)          # doctest: +SKIP
         >>> res.camera.K, res.rms_px, res.stddev                       # doctest: +SKIP
     """
-    obj3, img, mask, width, height, L, solver = _prepare(object_points, image_points, mask, image_size, solver, False)
+    obj3, img, mask, width, height, L, solver = _prepare(object_points, image_points, mask, image_size, solver, False, loss)
     raw = _core_jit(obj3, img, mask, width, height, loss, solver, int(max_steps))
     if check:
         s = float(max(width, height))
@@ -517,7 +544,7 @@ def calibrate_pinhole_batch(
     loss: AbstractLoss | None = None,
     solver: optx.AbstractLeastSquaresSolver | None = None,
     max_steps: int = 100,
-    mode: str = "map",
+    mode: str = "vmap",
 ) -> PinholeCalibration:
     """:func:`calibrate_pinhole` over B independent problems of the same shape, in one compiled call.
 
@@ -525,12 +552,12 @@ def calibrate_pinhole_batch(
         object_points: (N, 3) board points shared by all problems.
         image_points: (B, V, N, 2); mask: (B, V, N) (views of a problem may be padded with
             all-False masks).
-        mode: ``"map"`` (default) runs the problems one after another inside the compiled call
-            (``lax.map``): each keeps its own LM iteration count; ``"vmap"`` vectorises them
-            (``jax.vmap``): every problem then runs as many LM steps as the slowest one, and on
-            XLA CPU the batched small products were measured ~5× slower per problem step than
-            the unbatched ones (see ``jfusion bench calib``), so ``"vmap"`` pays off only on an
-            accelerator.
+        mode: ``"vmap"`` (default) vectorises the problems (``jax.vmap``): every problem runs as
+            many LM steps as the slowest one (5–6 for the default solver from Zhang's start), and
+            each step is one batched pass over all of them; ``"map"`` runs them one after another
+            inside the compiled call (``lax.map``), each with its own step count. On XLA CPU a batch
+            of 64 20-view problems took ~2 ms per problem with ``"vmap"`` and ~2× that with
+            ``"map"`` (``jfusion bench --suite calib``).
 
     Returns:
         a :class:`PinholeCalibration` whose leaves carry a leading batch axis B. No observability
@@ -538,6 +565,6 @@ def calibrate_pinhole_batch(
     """
     if mode not in ("map", "vmap"):
         raise InputError(f"mode: expected 'map' or 'vmap', got {mode!r}")
-    obj3, img, mask, width, height, L, solver = _prepare(object_points, image_points, mask, image_size, solver, True)
+    obj3, img, mask, width, height, L, solver = _prepare(object_points, image_points, mask, image_size, solver, True, loss)
     raw = _core_batch_jit(obj3, img, mask, width, height, loss, solver, int(max_steps), mode)
     return _result(raw, width=width, height=height, L=L, batched=True)
