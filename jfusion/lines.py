@@ -306,20 +306,22 @@ def soi_clusters(points, *, max_link_distance: float | None = None) -> np.ndarra
     if max_link_distance is not None:
         link &= dist <= max_link_distance
     ii, jj = np.nonzero(np.triu(link, 1))
-    # Union-find over the (few: a handful per point) edges, with path halving.
-    parent = list(range(m))
-
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    for a, b in zip(ii.tolist(), jj.tolist()):
-        ra, rb = find(a), find(b)
-        if ra != rb:
-            parent[max(ra, rb)] = min(ra, rb)
-    roots = np.asarray([find(a) for a in range(m)])
+    # Connected components by min-label hooking with pointer jumping (a few vectorised rounds).
+    roots = np.arange(m)
+    while True:
+        lo = np.minimum(roots[ii], roots[jj])
+        hooked = roots.copy()
+        np.minimum.at(hooked, roots[ii], lo)
+        np.minimum.at(hooked, roots[jj], lo)
+        while True:  # pointer jumping: every node points to its tree's root
+            jumped = hooked[hooked]
+            if np.array_equal(jumped, hooked):
+                break
+            hooked = jumped
+        hooked = hooked[roots]
+        if np.array_equal(hooked, roots):
+            break
+        roots = hooked
     _, labels = np.unique(roots, return_inverse=True)  # roots are minimal indices: ordered by first point
     return labels.astype(np.int64)
 
@@ -341,15 +343,18 @@ def _tls(p: np.ndarray) -> _Fit:
     """Orthogonal-regression line through p (n, 2): centroid + principal axis of the scatter.
 
     The normal is the eigenvector of the smallest eigenvalue λ of the scatter matrix
-    Σ = 1/n Σᵢ (pᵢ − c)(pᵢ − c)ᵀ; the RMS orthogonal residual is √λ.
+    Σ = 1/n Σᵢ (pᵢ − c)(pᵢ − c)ᵀ = [[a, b], [b, d]], in closed form: the principal axis is at
+    φ = ½ atan2(2b, a − d), λ = (a + d)/2 − √(((a − d)/2)² + b²); the RMS orthogonal residual is √λ.
     """
-    c = p.mean(axis=0)
+    n = p.shape[0]
+    c = p.sum(axis=0) / n
     q = p - c
-    cov = q.T @ q / p.shape[0]
-    w, v = np.linalg.eigh(cov)  # ascending
-    normal = v[:, 0]
-    direction = np.array([-normal[1], normal[0]])
-    return _Fit(c, direction, normal, float(math.sqrt(max(w[0], 0.0))), q @ normal)
+    a, b, d = (q[:, 0] @ q[:, 0]) / n, (q[:, 0] @ q[:, 1]) / n, (q[:, 1] @ q[:, 1]) / n
+    phi = 0.5 * math.atan2(2.0 * b, a - d)
+    direction = np.array([math.cos(phi), math.sin(phi)])
+    normal = np.array([-direction[1], direction[0]])
+    lam = 0.5 * (a + d) - math.hypot(0.5 * (a - d), b)
+    return _Fit(c, direction, normal, math.sqrt(max(lam, 0.0)), q @ normal)
 
 
 def _chord_distances(p: np.ndarray) -> np.ndarray:
@@ -408,14 +413,20 @@ def _merge(groups: list[np.ndarray], p: np.ndarray, sigma: np.ndarray, prm: Line
     apart than ``merge_gap`` or above ``merge_chi2`` never merge.
     """
     groups = list(groups)
+    known: dict[bytes, float] = {}
 
     def ssr(g: np.ndarray) -> float:
         if g.size <= 2:
             return 0.0
-        return float(np.sum((_tls(p[g]).residuals / sigma[g]) ** 2))
+        key = g.tobytes()
+        if key not in known:
+            r = _tls(p[g]).residuals / sigma[g]
+            known[key] = float(r @ r)
+        return known[key]
 
     def cost(g1: np.ndarray, g2: np.ndarray) -> float:
-        if np.linalg.norm(p[g2[0]] - p[g1[-1]]) > prm.merge_gap:
+        gap = p[g2[0]] - p[g1[-1]]
+        if math.hypot(gap[0], gap[1]) > prm.merge_gap:
             return math.inf
         stat = ssr(np.concatenate([g1, g2])) - ssr(g1) - ssr(g2)
         return stat if stat <= prm.merge_chi2 else math.inf
@@ -444,11 +455,12 @@ def _touching(g1: np.ndarray, g2: np.ndarray, p: np.ndarray) -> bool:
     k = int(g2[0] - g1[-1] - 1)
     if k < 0 or k > 4:
         return False
-    steps = np.concatenate(
-        [np.linalg.norm(np.diff(p[g1[-4:]], axis=0), axis=-1), np.linalg.norm(np.diff(p[g2[:4]], axis=0), axis=-1)]
-    )
-    spacing = float(np.median(steps)) if steps.size else 0.0
-    return bool(np.linalg.norm(p[g2[0]] - p[g1[-1]]) <= (k + 3) * spacing)
+    d = np.concatenate([np.diff(p[g1[-4:]], axis=0), np.diff(p[g2[:4]], axis=0)])
+    steps = np.sort(np.hypot(d[:, 0], d[:, 1]))
+    n = steps.size
+    spacing = float(0.5 * (steps[(n - 1) // 2] + steps[n // 2])) if n else 0.0  # the median
+    gap = p[g2[0]] - p[g1[-1]]
+    return bool(math.hypot(gap[0], gap[1]) <= (k + 3) * spacing)
 
 
 def _reassign(groups: list[np.ndarray], touching: list[bool], p: np.ndarray) -> list[np.ndarray]:
@@ -602,7 +614,7 @@ def extract_lines_from_points(
         out["valid"][k] = True
         out["n_points"][k] = cnt
         out["rms"][k] = rms
-    return Segments(**{key: jnp.asarray(val) for key, val in out.items()})
+    return Segments(**jax.device_put(out))
 
 
 def extract_lines(scan: LaserScan, params: LineParams | None = None) -> Segments:
@@ -638,5 +650,10 @@ def extract_lines(scan: LaserScan, params: LineParams | None = None) -> Segments
             extract_lines(jax.tree.map(lambda x, i=i: x[i], flat), prm) for i in range(flat.ranges.shape[0])
         ]
         return jax.tree.map(lambda *xs: jnp.stack(xs).reshape(batch + xs[0].shape), *items)
-    pts = np.asarray(scan.points(), dtype=float)
-    return extract_lines_from_points(pts, np.asarray(scan.valid, bool), params=prm)
+    # host-side points (NumPy, the scan's precision): r (cos θ, sin θ), θ = angle_min + i · increment
+    r = np.asarray(scan.ranges)
+    valid = np.asarray(scan.valid, bool)
+    th = np.asarray(scan.angle_min, r.dtype) + np.arange(r.shape[-1], dtype=r.dtype) * np.asarray(scan.angle_increment, r.dtype)
+    r = np.where(valid, r, 0.0).astype(r.dtype)
+    pts = np.stack([r * np.cos(th), r * np.sin(th)], axis=-1).astype(float)
+    return extract_lines_from_points(pts, valid, params=prm)

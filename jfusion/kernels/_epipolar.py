@@ -48,6 +48,7 @@ from ..errors import InputError, ShapeError
 from ..geometry import SE3
 from ..model import LocalModel
 from ..scan import Rig
+from ._fusion import fusion_barrier
 from ._raycast import _cast_planar, _rotate_planar
 from ._sample import _check_image, window_offsets
 from ._warp import camera2_pose
@@ -340,7 +341,9 @@ def _epipolar_vote(
     d = d_planar.T  # (N, 3) unit rays, laser-1 frame
     P = c1 + cand[..., None] * d[:, None, :]  # (N, J+1, 3)
     T_c2_l1 = T_l1_c2.inverse()
-    P_c2 = P @ T_c2_l1.rotation().as_matrix().T + T_c2_l1.translation()
+    R2, t2 = T_c2_l1.rotation().as_matrix(), T_c2_l1.translation()
+    # written out: a (N·(J+1), 3) × (3, 3) dot is a slow tiny matmul on XLA CPU
+    P_c2 = jnp.stack([R2[i, 0] * P[..., 0] + R2[i, 1] * P[..., 1] + R2[i, 2] * P[..., 2] + t2[i] for i in range(3)], axis=-1)
     uv, ok2 = camera2.project(P_c2)
     h2, w2 = image2.shape
     in2 = (uv[..., 0] >= r) & (uv[..., 0] <= w2 - 1 - r) & (uv[..., 1] >= r) & (uv[..., 1] <= h2 - 1 - r)
@@ -353,9 +356,11 @@ def _epipolar_vote(
     scores = _candidate_scores(p1, image2, uv, ok_c, window, var_floor, chunk)  # (N, J+1)
     s_cand, s_model = scores[:, :n_depths], jnp.where(hit.valid, scores[:, n_depths], _NONE)
 
-    # --- best candidate, parabolic refinement in inverse depth
-    jb = jnp.argmax(s_cand, axis=1)
-    best = jnp.take_along_axis(s_cand, jb[:, None], axis=1)[:, 0]
+    # --- best candidate (the first maximum: two plain reductions of the stored scores, not a
+    # variadic argmax that recomputes them), parabolic refinement in inverse depth
+    (s_cand,) = fusion_barrier(s_cand)
+    best = jnp.max(s_cand, axis=1)
+    jb = jnp.min(jnp.where(s_cand == best[:, None], jnp.arange(n_depths, dtype=jnp.int32), n_depths), axis=1)
     jm = jnp.clip(jb - 1, 0, n_depths - 1)
     jp = jnp.clip(jb + 1, 0, n_depths - 1)
     sm = jnp.take_along_axis(s_cand, jm[:, None], axis=1)[:, 0]

@@ -159,9 +159,10 @@ def ncc(
         b = jnp.where(m, b - _level(b, m), 0.0)
         ap, bp, mp = jnp.pad(a, pad), jnp.pad(b, pad), jnp.pad(m.astype(dtype), pad)
         chans = (ap, bp, ap * ap, bp * bp, ap * bp, mp)
-    # vertical pass (contiguous rows), materialised, then the horizontal pass fused with the rest
-    cols = fusion_barrier(*(_box_taps(c, 0, k) for c in chans))
-    sums = [_box_taps(c, 1, k) for c in cols]
+    # vertical pass (contiguous rows) of all channels as one stacked array (one fused loop that
+    # reads each padded image once), materialised; then the horizontal pass fused with the rest
+    (cols,) = fusion_barrier(jnp.stack([_box_taps(c, 0, k) for c in chans]))
+    sums = [_box_taps(cols[i], 1, k) for i in range(len(chans))]
     if valid is None:
         n = _counts_1d(h, k, dtype)[:, None] * _counts_1d(w, k, dtype)[None, :]
     else:
@@ -174,4 +175,6 @@ def ncc(
     cov = sums[4] * inv_n - mu_a * mu_b
     ok = has_n & (var_a > var_floor) & (var_b > var_floor)
     val = cov * lax.rsqrt(jnp.where(ok, var_a * var_b, 1.0))
-    return NCCResult(score=jnp.where(ok, jnp.clip(val, -1.0, 1.0), jnp.asarray(NO_EVIDENCE, dtype)))
+    # materialised: consumers (thresholds, 3×3 counts) must not each recompute the horizontal pass
+    (score,) = fusion_barrier(jnp.where(ok, jnp.clip(val, -1.0, 1.0), jnp.asarray(NO_EVIDENCE, dtype)))
+    return NCCResult(score=score)

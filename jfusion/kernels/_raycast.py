@@ -220,54 +220,120 @@ _GROUP = 4
 """Walls tested per pass of the image cast's loop (one fused pass over the pixels per group)."""
 
 
-def _cast_planar(model, origin, d_planar):
-    """:func:`raycast` of N rays from one origin, directions (3, N) component-major.
+def _pass_plan(wall_valid):
+    """Valid walls first (stable order, padded to whole groups), which slots hold one, and the
+    number of passes ⌈n_valid / 4⌉ of the image cast's loop."""
+    cap = wall_valid.shape[0]
+    n_groups = -(-cap // _GROUP)
+    order = jnp.argsort(~wall_valid, stable=True).astype(jnp.int32)
+    order = jnp.concatenate([order, jnp.zeros(n_groups * _GROUP - cap, jnp.int32)])
+    n_valid = jnp.sum(wall_valid)
+    slot_ok = jnp.arange(n_groups * _GROUP) < n_valid
+    return order, slot_ok, (n_valid + _GROUP - 1) // _GROUP
 
-    The same hit as ``vmap(raycast)`` (same packed keys, same exact recomputation), organised for
-    images: the valid walls are compacted to the front and the loop over them runs only
-    ⌈n_valid / 4⌉ passes of 4 walls each, so padding slots of the model cost nothing (a model of
-    capacity 32 with 8 walls costs 8 wall tests per pixel, not 32). The loop only selects the
-    winning primitive (integer keys, no gradient); depth and point are recomputed from the winner's
-    parameters and are differentiable as in :func:`raycast`.
+
+def _min_distance(origin, d, wall_a, wall_b, wall_valid, floor_z):
+    """t = min(t_floor, minₖ t_wall,k) of unit rays d (3, N) from one origin (inf on a miss).
+
+    One fused pass over the rays per group of 4 valid walls, carrying only t (a loop with a
+    dynamic trip count: not reverse-differentiable, see :func:`_depth`).
     """
-    dtype = d_planar.dtype
-    n = _norm3(d_planar)
-    d = d_planar / jnp.where(n > 0, n, 1.0)
-    cap = model.capacity
-    itype = _int_like(dtype)
-    nbits = max(1, int(cap + 1).bit_length())
-    low = (1 << nbits) - 1
+    order, slot_ok, n_pass = _pass_plan(wall_valid)
+
+    def one_pass(g, t_min):
+        for i in range(_GROUP):
+            k = order[g * _GROUP + i]
+            t_min = jnp.minimum(t_min, _wall_distance(origin, d, wall_a[k], wall_b[k], slot_ok[g * _GROUP + i]))
+        return t_min
+
+    return lax.fori_loop(0, n_pass, one_pass, _floor_distance(origin, d, floor_z))
+
+
+def _winner_index(origin, d, wall_a, wall_b, wall_valid, floor_z):
+    """The primitive each ray hits first (floor 0, wall k → k + 1, ``NO_SURFACE`` on a miss).
+
+    The loop carries one integer key per ray, the distance's bit pattern with the primitive index
+    in its low bits (as :func:`raycast`): one ``min`` per wall, no second array.
+    """
+    cap = wall_a.shape[0]
+    itype = _int_like(d.dtype)
+    low = (1 << max(1, int(cap + 1).bit_length())) - 1
 
     def key(t, k):
-        return (lax.bitcast_convert_type(t, itype) & ~itype(low)) | k.astype(itype)
+        return (lax.bitcast_convert_type(t, itype) & ~itype(low)) | jnp.asarray(k).astype(itype)
 
-    o_ng, d_ng = lax.stop_gradient(origin), lax.stop_gradient(d)
-    a_ng, b_ng = lax.stop_gradient(model.wall_a), lax.stop_gradient(model.wall_b)
-    t_floor_ng = _floor_distance(o_ng, d_ng, lax.stop_gradient(model.floor_z))
-    best0 = key(t_floor_ng, jnp.zeros((), jnp.int32))
-    n_groups = -(-cap // _GROUP)
-    order = jnp.argsort(~model.wall_valid, stable=True).astype(jnp.int32)  # valid walls first
-    order = jnp.concatenate([order, jnp.zeros(n_groups * _GROUP - cap, jnp.int32)])
-    slot_ok = jnp.arange(n_groups * _GROUP) < jnp.sum(model.wall_valid)
-    n_pass = (jnp.sum(model.wall_valid) + _GROUP - 1) // _GROUP
+    order, slot_ok, n_pass = _pass_plan(wall_valid)
 
     def one_pass(g, best):
         for i in range(_GROUP):
             k = order[g * _GROUP + i]
-            t = _wall_distance(o_ng, d_ng, a_ng[k], b_ng[k], slot_ok[g * _GROUP + i])
-            best = jnp.minimum(best, key(t, k + 1))
+            best = jnp.minimum(best, key(_wall_distance(origin, d, wall_a[k], wall_b[k], slot_ok[g * _GROUP + i]), k + 1))
         return best
 
-    best = lax.fori_loop(0, n_pass, one_pass, best0)
-    inf_key = key(jnp.asarray(jnp.inf, dtype), jnp.zeros((), jnp.int32))
-    valid = best < inf_key
-    idx = (best & itype(low)).astype(jnp.int32)
-    # exact, differentiable distance of the winning primitive
+    best = lax.fori_loop(0, n_pass, one_pass, key(_floor_distance(origin, d, floor_z), 0))
+    valid = best < key(jnp.asarray(jnp.inf, d.dtype), 0)
+    return jnp.where(valid, (best & itype(low)).astype(jnp.int32), jnp.int32(NO_SURFACE))
+
+
+def _exact_depth(origin, d, wall_a, wall_b, wall_valid, floor_z, idx):
+    """Distance of each ray to its primitive ``idx``, from that primitive's own parameters."""
+    cap = wall_a.shape[0]
     w = jnp.clip(idx - 1, 0, cap - 1)
-    t_floor = _floor_distance(origin, d, model.floor_z)
-    t_wall = _wall_distance(origin[:, None], d, model.wall_a[w].T, model.wall_b[w].T, model.wall_valid[w])
-    depth = jnp.where(valid, jnp.where(idx == FLOOR_ID, t_floor, t_wall), jnp.inf)
-    valid = valid & jnp.isfinite(depth)
+    t_floor = _floor_distance(origin, d, floor_z)
+    t_wall = _wall_distance(origin[:, None], d, wall_a[w].T, wall_b[w].T, wall_valid[w])
+    return jnp.where(idx == FLOOR_ID, t_floor, t_wall)
+
+
+@jax.custom_jvp
+def _depth(origin, d, wall_a, wall_b, wall_valid, floor_z):
+    """First-hit distance of unit rays d (3, N) from one origin: :func:`_min_distance`, with the
+    derivative of the winning primitive's formula (:func:`_exact_depth`), 0 on a miss."""
+    return _min_distance(origin, d, wall_a, wall_b, wall_valid, floor_z)
+
+
+@_depth.defjvp
+def _depth_jvp(primals, tangents):
+    origin, d, wall_a, wall_b, wall_valid, floor_z = primals
+    depth = _depth(*primals)
+    idx = _winner_index(*primals)
+    _, dt = jax.jvp(
+        lambda o, dd, a, b, fz: _exact_depth(o, dd, a, b, wall_valid, fz, idx),
+        (origin, d, wall_a, wall_b, floor_z),
+        (tangents[0], tangents[1], tangents[2], tangents[3], tangents[5]),
+    )
+    return depth, jnp.where(jnp.isfinite(depth), dt, 0.0)
+
+
+def _cast_components(model, origin, d_planar):
+    """(depth (N,), surface (N,), valid (N,), unit directions (3, N)) of N rays from one origin.
+
+    Depth is the exact minimum over the primitives; ``surface`` comes from a separate loop of
+    packed keys (XLA drops it when unused), so in a near-tie (distances within 2⁻¹⁸ relative) it
+    may name the other primitive.
+    """
+    n = _norm3(d_planar)
+    d = d_planar / jnp.where(n > 0, n, 1.0)
+    args = (origin, d, model.wall_a, model.wall_b, model.wall_valid, model.floor_z)
+    depth = _depth(*args)
+    surface = _winner_index(*jax.tree.map(lax.stop_gradient, args))
+    return depth, surface, jnp.isfinite(depth), d
+
+
+def _cast_planar(model, origin, d_planar):
+    """:func:`raycast` of N rays from one origin, directions (3, N) component-major.
+
+    Organised for images: the valid walls are compacted to the front and each loop over them runs
+    only ⌈n_valid / 4⌉ passes of 4 walls, so padding slots of the model cost nothing (a model of
+    capacity 32 with 8 walls costs 8 wall tests per pixel, not 32). Depth and point are
+    differentiable as in :func:`raycast`; see :func:`_cast_components` for near-ties.
+    """
+    depth, surface, valid, d = _cast_components(model, origin, d_planar)
     point = origin + (jnp.where(valid, depth, 0.0) * d).T
-    surface = jnp.where(valid, idx, jnp.int32(NO_SURFACE))
     return RayHit(depth=depth, point=point, surface=surface, valid=valid)
+
+
+def _nearest_distance(model, origin, d_planar):
+    """Distance to the first hit of unit rays (3, N) from one origin, inf on a miss; not
+    differentiated (for occlusion tests)."""
+    args = (origin, d_planar, model.wall_a, model.wall_b, model.wall_valid, model.floor_z)
+    return _min_distance(*jax.tree.map(lax.stop_gradient, args))

@@ -26,7 +26,8 @@ from ..errors import ShapeError
 from ..geometry import SE3
 from ..model import LocalModel
 from ..scan import Rig
-from ._raycast import RayHit, _cast_planar, _rotate_planar, camera_rays
+from ._fusion import fusion_barrier
+from ._raycast import RayHit, _cast_components, _nearest_distance, _norm3, _rotate_planar, camera_rays
 from ._sample import _check_image, bilinear
 
 __all__ = ["WarpResult", "warp", "warp_map", "camera2_pose"]
@@ -63,6 +64,12 @@ def camera2_pose(rig: Rig, T_laser1_laser2: SE3) -> tuple[SE3, SE3]:
 
 
 def _map_and_masks(model, camera1, camera2, rig, T_laser1_laser2, rays1, occlusion_tol):
+    """Camera-1 cast, projection into camera 2 and the occlusion test, as three fused passes.
+
+    Each stage's outputs are materialised (:func:`fusion_barrier`) before the next reads them:
+    left to itself XLA fuses the cast into every consumer of the hit (the projection, the
+    occlusion cast, the bilinear gathers, the NCC's window sums) and recomputes it there.
+    """
     if rays1 is None:
         rays1 = camera_rays(camera1)
     if tuple(rays1.shape) != (camera1.height, camera1.width, 3):
@@ -70,20 +77,24 @@ def _map_and_masks(model, camera1, camera2, rig, T_laser1_laser2, rays1, occlusi
     h, w = camera1.height, camera1.width
     T_l1_c1, T_l1_c2 = camera2_pose(rig, T_laser1_laser2)
     c1 = T_l1_c1.translation()
-    hit = _cast_planar(model, c1, _rotate_planar(T_l1_c1.rotation().as_matrix(), rays1))
-    P = hit.point  # (N, 3) laser-1 frame
+    depth, surface, hit_valid, d = _cast_components(model, c1, _rotate_planar(T_l1_c1.rotation().as_matrix(), rays1))
+    P = c1[:, None] + jnp.where(hit_valid, depth, 0.0) * d  # (3, N) laser-1 frame
+    depth, hit_valid, P = fusion_barrier(depth, hit_valid, P)
     # into camera 2 and onto its image
     T_c2_l1 = T_l1_c2.inverse()
-    P_c2 = _rotate_planar(T_c2_l1.rotation().as_matrix(), P).T + T_c2_l1.translation()
+    R, t = T_c2_l1.rotation().as_matrix(), T_c2_l1.translation()
+    P_c2 = jnp.stack([R[i, 0] * P[0] + R[i, 1] * P[1] + R[i, 2] * P[2] + t[i] for i in range(3)], axis=-1)
     uv, ok2 = camera2.project(P_c2)
     # occlusion: cast from C2 towards P, occluded if the model is hit clearly before P
     c2 = T_l1_c2.translation()
-    v = P - c2
-    dist = jnp.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
-    hit2 = _cast_planar(model, c2, v.T)
-    occluded = hit.valid & hit2.valid & (hit2.depth < dist - occlusion_tol)
-    in_view = hit.valid & ok2
+    v = P - c2[:, None]
+    dist = _norm3(v)
+    t2 = _nearest_distance(model, c2, v / jnp.where(dist > 0, dist, 1.0))
+    occluded = hit_valid & (t2 < dist - occlusion_tol)
+    in_view = hit_valid & ok2
     valid = in_view & ~occluded
+    uv, valid, in_view, occluded = fusion_barrier(uv, valid, in_view, occluded)
+    hit = RayHit(depth=depth, point=P.T, surface=surface, valid=hit_valid)
     hit = jax.tree.map(lambda x: x.reshape((h, w) + x.shape[1:]), hit)
     return uv.reshape(h, w, 2), valid.reshape(h, w), in_view.reshape(h, w), occluded.reshape(h, w), hit
 
@@ -151,5 +162,5 @@ def warp(
     )
     sampled = bilinear(image2, uv[..., 0], uv[..., 1])
     mask = valid if sampled.ndim == 2 else valid[..., None]
-    warped = jnp.where(mask, sampled, 0.0)
+    (warped,) = fusion_barrier(jnp.where(mask, sampled, 0.0))  # not recomputed by its consumers
     return WarpResult(warped=warped, valid=valid, map_xy=uv, hit=hit, in_view=in_view, occluded=occluded)

@@ -140,17 +140,19 @@ def _arc_samples(segments: Segments, n: int):
     return pts, jnp.where(m, total / n, 0.0), m, k
 
 
-def _closest_point(p, a, b):
-    """Nearest point to p on the segment a–b (arrays (..., 2), broadcast); a when a = b.
+def _closest_xy(px, py, ax, ay, bx, by):
+    """Nearest point (qx, qy) to p on the segment a–b, by components (arrays broadcast); a when a = b.
 
     q = a + t (b − a), t = clip((p − a)·(b − a)/|b − a|², 0, 1), with the division guarded
-    (double ``where``) so that degenerate segments have finite gradients.
+    (double ``where``) so that degenerate segments have finite gradients. Written by components:
+    XLA on CPU runs reductions over a trailing axis of size 2 as slow separate loops.
     """
-    e = b - a
-    ee = jnp.sum(e * e, axis=-1)
-    ok = ee > jnp.finfo(e.dtype).tiny
-    t = jnp.clip(jnp.sum((p - a) * e, axis=-1) / jnp.where(ok, ee, 1.0), 0.0, 1.0)
-    return a + jnp.where(ok, t, 0.0)[..., None] * e
+    ex, ey = bx - ax, by - ay
+    ee = ex * ex + ey * ey
+    ok = ee > jnp.finfo(ee.dtype).tiny
+    t = jnp.clip(((px - ax) * ex + (py - ay) * ey) / jnp.where(ok, ee, 1.0), 0.0, 1.0)
+    t = jnp.where(ok, t, 0.0)
+    return ax + t * ex, ay + t * ey
 
 
 def point_segment_sqdist(p: Float[Array, "*b 2"], a: Float[Array, "*b 2"], b: Float[Array, "*b 2"]) -> Float[Array, "*b"]:
@@ -159,20 +161,23 @@ def point_segment_sqdist(p: Float[Array, "*b 2"], a: Float[Array, "*b 2"], b: Fl
     d² = |p − (a + t (b − a))|², t = clip((p − a)·(b − a)/|b − a|², 0, 1): continuously
     differentiable in p, a, b (the squared distance to a convex set), also for a = b.
     """
-    d = p - _closest_point(p, a, b)
-    return jnp.sum(d * d, axis=-1)
+    qx, qy = _closest_xy(p[..., 0], p[..., 1], a[..., 0], a[..., 1], b[..., 0], b[..., 1])
+    dx, dy = p[..., 0] - qx, p[..., 1] - qy
+    return dx * dx + dy * dy
 
 
-def _pairwise_sqdist(points: Float[Array, "m 2"], segments: Segments) -> Float[Array, "m k"]:
+def _pairwise_sqdist(px: Float[Array, " m"], py: Float[Array, " m"], segments: Segments) -> Float[Array, "m k"]:
     """(M, K) squared distances of every point to every segment slot (inf for padding slots)."""
-    d2 = point_segment_sqdist(points[:, None, :], segments.endpoints[None, :, 0, :], segments.endpoints[None, :, 1, :])
-    return jnp.where(segments.valid[None, :], d2, jnp.inf)
+    e = segments.endpoints
+    qx, qy = _closest_xy(px[:, None], py[:, None], e[None, :, 0, 0], e[None, :, 0, 1], e[None, :, 1, 0], e[None, :, 1, 1])
+    dx, dy = px[:, None] - qx, py[:, None] - qy
+    return jnp.where(segments.valid[None, :], dx * dx + dy * dy, jnp.inf)
 
 
-def _apply(y: Float[Array, "3"], p: Float[Array, "m 2"]) -> Float[Array, "m 2"]:
-    """T(x, y, θ) applied to points: R(θ) p + (x, y)."""
+def _apply(y: Float[Array, "3"], px: Float[Array, " m"], py: Float[Array, " m"]):
+    """T(x, y, θ) applied to points by components: R(θ) p + (x, y)."""
     c, s = jnp.cos(y[2]), jnp.sin(y[2])
-    return jnp.stack([c * p[:, 0] - s * p[:, 1] + y[0], s * p[:, 0] + c * p[:, 1] + y[1]], axis=-1)
+    return c * px - s * py + y[0], s * px + c * py + y[1]
 
 
 def _check_segments(s, name: str) -> None:
@@ -213,29 +218,30 @@ def hausdorff_distance(
     pts, _, m = sample_segments(A, samples_per_segment, include_ends=True)
     if T is not None:
         pts = T.apply(pts)
-    dmin2 = jnp.min(_pairwise_sqdist(pts, B), axis=1)
+    dmin2 = jnp.min(_pairwise_sqdist(pts[:, 0], pts[:, 1], B), axis=1)
     dmax2 = jnp.max(jnp.where(m, dmin2, -jnp.inf))
     dmax2 = jnp.where(jnp.any(m), dmax2, 0.0)  # max over an empty A: 0; an empty B leaves inf
     ok = jnp.isfinite(dmax2) & (dmax2 > 0)
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, dmax2, 1.0)), jnp.where(jnp.isfinite(dmax2), 0.0, jnp.inf))
 
 
-def _soft_sq(p, a, b, valid, tau):
-    """Boltzmann soft-min of squared distances of points p (M, 2) to candidate segments.
+def _soft_sq(px, py, ax, ay, bx, by, valid, tau):
+    """Boltzmann soft-min of squared distances of points (px, py) (M,) to candidate segments.
 
-    a, b: (M, C, 2) or (1, C, 2) candidate end points; valid: matching mask. Returns √w (M, C),
-    the vectors p − q (M, C, 2) to the nearest points, and δ² = Σ w d² (M,).
+    ax … by: (M, C) or (1, C) candidate end points by component; valid: matching mask. Returns √w
+    (M, C), the vectors p − q to the nearest points as (dx, dy) (M, C) each, and δ² = Σ w d² (M,).
     """
-    q = _closest_point(p[:, None, :], a, b)
-    diff = p[:, None, :] - q
-    d2 = jnp.sum(diff * diff, axis=-1)
+    qx, qy = _closest_xy(px[:, None], py[:, None], ax, ay, bx, by)
+    dx, dy = px[:, None] - qx, py[:, None] - qy
+    d2 = dx * dx + dy * dy
     any_valid = jnp.any(valid, axis=-1, keepdims=True)
     logits = jnp.where(valid, -d2 / (tau * tau), -jnp.inf)
     logits = jnp.where(any_valid, logits, 0.0)  # nothing to match: uniform weights, masked below
     logw = jax.nn.log_softmax(logits, axis=-1)
     w = jnp.where(valid, jnp.exp(logw), 0.0)
     sw = jnp.where(valid, jnp.exp(0.5 * logw), 0.0)  # √w, smooth where w → 0
-    return sw, jnp.where(valid[..., None], diff, 0.0), jnp.sum(w * jnp.where(valid, d2, 0.0), axis=-1)
+    delta2 = jnp.sum(w * jnp.where(valid, d2, 0.0), axis=-1)
+    return sw, jnp.where(valid, dx, 0.0), jnp.where(valid, dy, 0.0), delta2
 
 
 @eqx.filter_jit
@@ -267,8 +273,9 @@ def soft_hausdorff(
     y = jnp.asarray(y, pts.dtype)
     temperature = jnp.asarray(temperature, pts.dtype)
     power = jnp.asarray(power, pts.dtype)
-    ends = B.endpoints[None]
-    _, _, delta2 = _soft_sq(_apply(y, pts), ends[:, :, 0, :], ends[:, :, 1, :], B.valid[None, :], temperature)
+    e = B.endpoints[None]
+    px, py = _apply(y, pts[:, 0], pts[:, 1])
+    *_, delta2 = _soft_sq(px, py, e[..., 0, 0], e[..., 0, 1], e[..., 1, 0], e[..., 1, 1], B.valid[None, :], temperature)
     ok = m & jnp.any(B.valid) & (delta2 > 0)
     dp = jnp.where(ok, jnp.where(ok, delta2, 1.0) ** (power / 2.0), 0.0)
     total = jnp.sum(om)
@@ -283,9 +290,9 @@ def soft_hausdorff(
 
 def _residuals(y, args):
     """(M, 2C) residuals rⱼ = √ω̄ⱼ · c · loss((√wⱼₖ (T aⱼ − qⱼₖ))ₖ / c): ½Σr² = ½Σ ω̄ⱼ c² ρ(δⱼ²/c²)."""
-    pts, sw_bar, ca, cb, cvalid, tau, scale, loss = args
-    sw, diff, _ = _soft_sq(_apply(y, pts), ca, cb, cvalid, tau)
-    e = (sw[..., None] * diff).reshape(pts.shape[0], -1)  # |eⱼ|² = δⱼ²
+    px, py, sw_bar, ax, ay, bx, by, cvalid, tau, scale, loss = args
+    sw, dx, dy, _ = _soft_sq(*_apply(y, px, py), ax, ay, bx, by, cvalid, tau)
+    e = jnp.concatenate([sw * dx, sw * dy], axis=-1)  # |eⱼ|² = δⱼ²
     if loss is not None:
         e = scale * loss(e / scale, axis=-1)
     return sw_bar[:, None] * e
@@ -402,13 +409,15 @@ def _match(
     stages = (jnp.asarray(schedule.temperatures, dtype), jnp.asarray(schedule.loss_scales, dtype))
     ends = B.endpoints.astype(dtype)
 
+    px, py = pts[:, 0], pts[:, 1]
+
     def stage(carry, tc):
         y, steps, _ = carry
         tau, scale = tc
-        d2 = _pairwise_sqdist(_apply(y, pts), B)
+        d2 = _pairwise_sqdist(*_apply(y, px, py), B)
         neg, idx = jax.lax.top_k(-d2, n_cand)
         cvalid = m[:, None] & jnp.isfinite(neg)
-        args = (pts, sw_bar, ends[idx, 0, :], ends[idx, 1, :], cvalid, tau, scale, loss)
+        args = (px, py, sw_bar, ends[idx, 0, 0], ends[idx, 0, 1], ends[idx, 1, 0], ends[idx, 1, 1], cvalid, tau, scale, loss)
         sol = optx.least_squares(
             _residuals, solver, y, args=args, max_steps=schedule.steps_per_stage, throw=False
         )
@@ -418,8 +427,8 @@ def _match(
     (y, steps, ok_last), _ = jax.lax.scan(stage, (y0, jnp.zeros((), jnp.int32), jnp.zeros((), bool)), stages)
 
     # Diagnostics with hard assignment at the solution.
-    moved = _apply(y, pts)
-    d2 = _pairwise_sqdist(moved, B)
+    mx, my = _apply(y, px, py)
+    d2 = _pairwise_sqdist(mx, my, B)
     k = jnp.argmin(d2, axis=1)
     dmin2 = jnp.take_along_axis(d2, k[:, None], axis=1)[:, 0]
     inl = m & (dmin2 <= max_correspondence_distance**2)
@@ -429,15 +438,14 @@ def _match(
     inlier_rmse = jnp.sqrt(jnp.sum(w_in * jnp.where(inl, dmin2, 0.0)) / jnp.where(n_in > 0, n_in, 1.0))
 
     # Point-to-line residuals of the inliers against their nearest segment's line.
-    nrm = B.normals[k].astype(dtype)
-    r_pl = jnp.sum(nrm * (moved - ends[k, 0, :]), axis=-1)
+    nx, ny = B.normals[k, 0].astype(dtype), B.normals[k, 1].astype(dtype)
+    r_pl = nx * (mx - ends[k, 0, 0]) + ny * (my - ends[k, 0, 1])
     c, s = jnp.cos(y[2]), jnp.sin(y[2])
-    dR_p = jnp.stack([-s * pts[:, 0] - c * pts[:, 1], c * pts[:, 0] - s * pts[:, 1]], axis=-1)
-    J = jnp.stack([nrm[:, 0], nrm[:, 1], jnp.sum(nrm * dR_p, axis=-1)], axis=-1)
+    J = jnp.stack([nx, ny, nx * (-s * px - c * py) + ny * (c * px - s * py)], axis=-1)
     wcov = inl.astype(dtype)
     cnt = jnp.maximum(jnp.sum(wcov), 1.0)
-    centre = jnp.sum(moved * wcov[:, None], axis=0) / cnt
-    spread = jnp.sqrt(jnp.sum(wcov * jnp.sum((moved - centre) ** 2, axis=-1)) / cnt)
+    cx, cy = jnp.sum(mx * wcov) / cnt, jnp.sum(my * wcov) / cnt
+    spread = jnp.sqrt(jnp.sum(wcov * ((mx - cx) ** 2 + (my - cy) ** 2)) / cnt)
     # Samples along one fitted segment share its two line errors (offset, angle): each segment
     # with inliers counts as two independent observations.
     per_seg = jnp.sum(jax.nn.one_hot(slot, segments2.capacity, dtype=dtype) * wcov[:, None], axis=0)
