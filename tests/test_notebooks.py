@@ -24,8 +24,17 @@ CELL_TIMEOUT_S = 300
 KERNEL = "python3"
 
 
+# the two longest studies (≈ 1–2 min each on 2 cores) run with `pytest -m slow`; the library calls they
+# make are tested on their own in the default run
+SLOW_NOTEBOOKS = {"02_joint_calibration.ipynb", "03_corridor_model.ipynb"}
+
+
 def _notebooks():
     return sorted(NOTEBOOKS.glob("*.ipynb"))
+
+
+def _notebook_params():
+    return [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW_NOTEBOOKS else p for p in _notebooks()]
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +62,7 @@ def test_notebooks_are_committed_without_outputs():
                 assert not cell.outputs and cell.execution_count is None, f"{path.name}: cell {i} has outputs"
 
 
-@pytest.mark.parametrize("path", _notebooks(), ids=lambda p: p.name)
+@pytest.mark.parametrize("path", _notebook_params(), ids=lambda p: p.name)
 def test_notebook_runs(path, kernel_dir):
     from jupyter_client.kernelspec import KernelSpecManager
     from jupyter_client.manager import KernelManager
