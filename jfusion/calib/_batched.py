@@ -40,6 +40,8 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
+from .._smallops import matmul as _mm
+
 __all__ = ["ArrowSystem", "ArrowLevenbergMarquardt", "arrow_covariance", "PinholeNormalEquations", "pinhole_point_residuals", "spd_solve"]
 
 
@@ -60,12 +62,6 @@ class ArrowSystem(eqx.Module):
     Vb: Float[Array, "v p p"]
     gt: Float[Array, " g"]
     gp: Float[Array, "v p"]
-
-
-def _mm(a, b):
-    """Tiny matrix product a @ b over leading batch axes, as a broadcast multiply and sum (XLA CPU runs
-    a batched ``dot`` of 3 × 3 matrices as one library call per matrix)."""
-    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
 
 
 def _cross(a, b):

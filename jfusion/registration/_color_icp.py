@@ -75,6 +75,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
+from .._smallops import dot as _dot
 from ..color import yiq_distance
 from ..errors import InputError, ShapeError, check_array
 from ..geometry import SE3
@@ -309,12 +310,6 @@ def _moment_index() -> np.ndarray:
 _M_INDEX = _moment_index()
 
 
-def _dot3(a, b):
-    """Σ_c a_c b_c over a last axis of length 3, elementwise (XLA's CPU reduction over a minor axis
-    of 3 was 4× slower, measured)."""
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
-
-
 def _quadratics(b, nrm, w, cfg: ColorICPConfig, colour=None):
     """Each pair's cost as a quadratic in its moved, centred source point y = R a + t:
     w [(1 − β)(nᵀ(y − b))² + β ‖y − b‖²] (+ Σ_ch wc_ch (g_chᵀ y + o_ch)² with ``colour`` =
@@ -325,10 +320,10 @@ def _quadratics(b, nrm, w, cfg: ColorICPConfig, colour=None):
     zero = jnp.zeros_like(w)
     P = [wq if i == k else zero for i, k in _SYM]
     v = [-wq * b[:, i] for i in range(3)]
-    q = wq * _dot3(b, b)
+    q = wq * _dot(b, b)
     rows = []
     if cfg.point_to_plane:
-        rows.append((nrm, -_dot3(nrm, b), (1.0 - beta) * w))
+        rows.append((nrm, -_dot(nrm, b), (1.0 - beta) * w))
     if colour is not None:
         g, o, wc = colour
         rows += [(g[:, ch], o[:, ch], wc[:, ch]) for ch in range(3)]
@@ -431,9 +426,9 @@ def _smallest_eigvec(C):
     lam = jnp.where(pos, q + 2.0 * p * jnp.cos(phi + 2.0 * jnp.pi / 3.0), q)
     A = C - lam[..., None, None] * jnp.eye(3, dtype=dt)
     v = jnp.cross(A[..., 0, :], A[..., 1, :])
-    vn2 = _dot3(v, v)
+    vn2 = _dot(v, v)
     for u in (jnp.cross(A[..., 0, :], A[..., 2, :]), jnp.cross(A[..., 1, :], A[..., 2, :])):
-        un2 = _dot3(u, u)
+        un2 = _dot(u, u)
         longer = un2 > vn2  # the first longest (argmax order)
         v, vn2 = jnp.where(longer[..., None], u, v), jnp.where(longer, un2, vn2)
     ok = vn2 > tiny
@@ -533,7 +528,7 @@ def _iterate(src_ng, src_c, tgt_ng, tgt_c, smask, tmask, init: SE3, cfg: ColorIC
         j = jnp.full(x.shape[:1], m_tgt, jnp.int32)
         for col in range(K):
             xyz = lists.xyz[:, col]
-            d2 = _dot3(x - xyz, x - xyz)
+            d2 = _dot(x - xyz, x - xyz)
             score = d2 + kappa2 * lists.dc[:, col] ** 2 if cfg.use_color else d2
             better = lists.ok[:, col] & (d2 <= maxd2) & (score < best)
             best = jnp.where(better, score, best)
@@ -544,7 +539,7 @@ def _iterate(src_ng, src_c, tgt_ng, tgt_c, smask, tmask, init: SE3, cfg: ColorIC
         found = smask & jnp.isfinite(best)
         nq = lists.nrm
         d = jnp.sqrt(jnp.maximum(d2_best, 0.0))
-        keep = found & (_dot3(nq, nq) > 0.5) if cfg.point_to_plane else found
+        keep = found & (_dot(nq, nq) > 0.5) if cfg.point_to_plane else found
         if cfg.use_color:
             dc = dc_best
             mu, sd = _mean_std(dc, keep)
@@ -554,7 +549,7 @@ def _iterate(src_ng, src_c, tgt_ng, tgt_c, smask, tmask, init: SE3, cfg: ColorIC
             keep = keep & (d <= jnp.maximum(mu + cfg.distance_k_sigma * sd, cfg.min_distance))
         if cfg.point_to_plane:
             beta = cfg.tangential_weight
-            r = jnp.sqrt(jnp.maximum((1.0 - beta) * _dot3(nq, x - q) ** 2 + beta * d * d, 0.0))
+            r = jnp.sqrt(jnp.maximum((1.0 - beta) * _dot(nq, x - q) ** 2 + beta * d * d, 0.0))
         else:
             r = d
         cnt = jnp.sum(keep.astype(dt))
@@ -577,7 +572,7 @@ def _iterate(src_ng, src_c, tgt_ng, tgt_c, smask, tmask, init: SE3, cfg: ColorIC
         mu = jnp.sum(jnp.where(ok[..., None], xyz, 0.0), 1) / cnt
         cbar = jnp.sum(jnp.where(ok[..., None], col, 0.0), 1) / cnt
         d = jnp.where(ok[..., None], xyz - mu[:, None], 0.0)
-        d = d - _dot3(d, nrm[:, None])[..., None] * nrm[:, None]
+        d = d - _dot(d, nrm[:, None])[..., None] * nrm[:, None]
         dcol = jnp.where(ok[..., None], col - cbar[:, None], 0.0)
         G = jnp.einsum("nki,nkj->nij", d, d)
         tr = G[:, 0, 0] + G[:, 1, 1] + G[:, 2, 2]
@@ -585,10 +580,10 @@ def _iterate(src_ng, src_c, tgt_ng, tgt_c, smask, tmask, init: SE3, cfg: ColorIC
         b = jnp.einsum("nki,nkc->nci", d, dcol)  # (n, channel, 3)
         # G⁻¹ by the adjugate (symmetric 3 × 3)
         adj = jnp.stack([jnp.cross(G[:, 1], G[:, 2]), jnp.cross(G[:, 2], G[:, 0]), jnp.cross(G[:, 0], G[:, 1])], 1)
-        det = _dot3(G[:, 0], adj[:, 0])
+        det = _dot(G[:, 0], adj[:, 0])
         grad = jnp.einsum("nij,ncj->nci", adj, b) / jnp.where(jnp.abs(det) > 0, det, 1.0)[:, None, None]
-        grad = grad - _dot3(grad, nrm[:, None])[..., None] * nrm[:, None]  # in the plane
-        good = (jnp.sum(ok, -1) >= 3) & (_dot3(nrm, nrm) > 0.5)
+        grad = grad - _dot(grad, nrm[:, None])[..., None] * nrm[:, None]  # in the plane
+        good = (jnp.sum(ok, -1) >= 3) & (_dot(nrm, nrm) > 0.5)
         return mu, cbar, jnp.where(good[:, None, None], grad, 0.0)
 
     def step(T: SE3, pairs: _Pairs, x, lists: _Lists):
@@ -601,7 +596,7 @@ def _iterate(src_ng, src_c, tgt_ng, tgt_c, smask, tmask, init: SE3, cfg: ColorIC
         if use_grad:
             # γ λ_ch (g_chᵀ(y + c − μ) + c̄_ch − c_s,ch)², y = R a + t
             g = lists.grad
-            off = [_dot3(g[:, ch], c[None] - lists.mu) + lists.cbar[:, ch] - src_c[:, ch] for ch in range(3)]
+            off = [_dot(g[:, ch], c[None] - lists.mu) + lists.cbar[:, ch] - src_c[:, ch] for ch in range(3)]
             colour = (g, jnp.stack(off, -1), wn[:, None] * lam_g[None])
         L = _sqrt_psd(_moment_matrix(a, *_quadratics(b, pairs.nrm, wn, cfg, colour)))
         sol = optx.least_squares(_moment_residuals, optx.GaussNewton(rtol=1e-12, atol=1e-12), jnp.zeros(6, dt),
