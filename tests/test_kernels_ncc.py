@@ -163,6 +163,38 @@ def test_eager_jit_vmap_agree():
         np.testing.assert_allclose(np.asarray(inner(A[i], B[i])), np.asarray(e), atol=1e-12)
 
 
+def test_vmap_rule_masks_mixed_axes_and_gradients():
+    """The batching rule (a loop over pairs on a CPU) against per-pair calls: masked, with only
+    some arguments batched, and under jax.grad (vmap of grad and grad of vmap)."""
+    pairs = [_pair(s, 20, 24) for s in range(3)]
+    A = jnp.asarray(np.stack([p[0] for p in pairs]))
+    B = jnp.asarray(np.stack([p[1] for p in pairs]))
+    M = jnp.asarray(np.random.default_rng(3).random(A.shape) > 0.2)
+    floors = jnp.asarray([1e-4, 3e-3, 1e-2])
+
+    def one(a, b, m, v):
+        return ncc(a, b, window=5, valid=m, var_floor=v).score
+
+    def loss(b, a, m):
+        return jnp.sum(ncc(a, b, window=5, valid=m).ncc)
+
+    vm = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None))).lower(A, B, M, 1e-4).compile()
+    assert ("while" in vm.as_text()) == (jax.default_backend() == "cpu")
+    batched = vm(A, B, M, 1e-4)
+    mixed = jax.jit(jax.vmap(one, in_axes=(0, None, None, 0)))(A, B[0], M[0], floors)
+    grad = jax.jit(jax.grad(loss))
+    vg = jax.jit(jax.vmap(jax.grad(loss)))(B, A, M)
+    gv = jax.jit(jax.grad(lambda X: jnp.sum(jax.vmap(loss)(X, A, M))))(B)
+    single = jax.jit(one)
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(single(A[i], B[i], M[i], 1e-4)), atol=1e-12)
+        np.testing.assert_allclose(np.asarray(mixed[i]), np.asarray(single(A[i], B[0], M[0], floors[i])), atol=1e-12)
+        g = np.asarray(grad(B[i], A[i], M[i]))
+        assert np.abs(g).max() > 0
+        np.testing.assert_allclose(np.asarray(vg[i]), g, atol=1e-10)
+        np.testing.assert_allclose(np.asarray(gv[i]), g, atol=1e-10)
+
+
 def test_bad_inputs_raise():
     a, b = _pair(0)
     with pytest.raises(InputError, match="window"):

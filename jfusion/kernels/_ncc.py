@@ -11,12 +11,19 @@ they have. A window has **evidence** when n ≥ ``min_valid`` and both variances
 ``var_floor``; elsewhere the NCC is undefined (flat texture, too few pixels) and reported as "no
 evidence", which callers must not read as "inconsistent".
 
-Performance (640×480, 7×7, float32, 2-core CPU): ~1.1–1.3 ms per pair against 2.6–2.7 ms for
+Performance (640×480, 7×7, float32, 2-core CPU): ~0.9–1.3 ms per pair against 2.6–2.7 ms for
 OpenCV's ``sepFilter2D`` formulation. The two passes are separated by a fusion barrier (see
 :mod:`._fusion`); without it XLA fuses them into one k²-tap loop (17 ms). ``reduce_window`` passes
 cost ~1.7 ms, summed-area tables more and lose float32 precision. The images are shifted by a
 coarse mean (of every 16th pixel) before the sums so that float32 sums of squares keep their
-precision.
+precision. The window counts are products of per-row and per-column counts, n = n_r n_c, so the
+score needs no per-pixel division for them.
+
+**Batches**: under ``vmap`` on a CPU the pairs run one after the other (a loop that writes each
+score straight into the batch output), since a vmapped NCC materialises the five window sums of
+every pair at once (400 MB for 64 pairs) and ran 4–5× slower per pair than a ``lax.map``; on other
+backends ``vmap`` vectorises as usual (``lax.platform_dependent``). Derivatives (``jax.grad``,
+``vmap`` of them) go through the plain vectorised form (a ``custom_jvp``), so they are unchanged.
 
 Based on: J. P. Lewis, "Fast Normalized Cross-Correlation" (1995), box-filter form; OpenCV
 ``matchTemplate`` ``TM_CCOEFF_NORMED``.
@@ -81,12 +88,9 @@ def _counts_1d(n: int, k: int, dtype):
 
 
 def _level(x, m):
-    """A coarse mean of the (valid) image, from every 16th pixel: the shift that keeps float32
+    """A coarse mean of the valid pixels, from every 16th pixel: the shift that keeps float32
     sums of squares precise (NCC is invariant to it)."""
-    xs = x[::16, ::16]
-    if m is None:
-        return jnp.mean(xs)
-    ms = m[::16, ::16]
+    xs, ms = x[::16, ::16], m[::16, ::16]
     cnt = jnp.sum(ms)
     return jnp.where(cnt > 0, jnp.sum(jnp.where(ms, xs, 0.0)) / jnp.maximum(cnt, 1), 0.0)
 
@@ -142,19 +146,33 @@ def ncc(
         >>> inconsistent = res.evidence & (res.ncc < 0.5)
     """
     a, b = _check(a, b, window, valid, min_valid)
-    k = window
+    need = (window * window + 1) // 2 if min_valid is None else min_valid
+    var_floor = jnp.asarray(var_floor, a.dtype)
+    if valid is None:
+        score = _batched(window, need, False)(a, b, var_floor)
+    else:
+        score = _batched(window, need, True)(a, b, var_floor, valid.astype(bool))
+    return NCCResult(score=score)
+
+
+def _score(
+    a: Float[Array, "h w"], b: Float[Array, "h w"], var_floor: Float[Array, ""], m: Bool[Array, "h w"] | None,
+    *, k: int, need: int, materialise: bool,
+) -> Float[Array, "h w"]:
+    """The score of one pair (see :func:`ncc`); ``m`` is the valid mask or None. ``materialise``:
+    put the score behind a fusion barrier (for consumers that read it several times)."""
     r = k // 2
     h, w = a.shape
     dtype = a.dtype
-    need = (k * k + 1) // 2 if min_valid is None else min_valid
     pad = ((r, r), (r, r))
-    if valid is None:
-        a = a - _level(a, None)
-        b = b - _level(b, None)
+    if m is None:
+        # coarse means of every 16th pixel (both images in one reduction)
+        lv = jnp.mean(jnp.stack([a[::16, ::16], b[::16, ::16]]), axis=(1, 2))
+        a = a - lv[0]
+        b = b - lv[1]
         ap, bp = jnp.pad(a, pad), jnp.pad(b, pad)
         chans = (ap, bp, ap * ap, bp * bp, ap * bp)
     else:
-        m = valid.astype(bool)
         a = jnp.where(m, a - _level(a, m), 0.0)
         b = jnp.where(m, b - _level(b, m), 0.0)
         ap, bp, mp = jnp.pad(a, pad), jnp.pad(b, pad), jnp.pad(m.astype(dtype), pad)
@@ -163,18 +181,63 @@ def ncc(
     # reads each padded image once), materialised; then the horizontal pass fused with the rest
     (cols,) = fusion_barrier(jnp.stack([_box_taps(c, 0, k) for c in chans]))
     sums = [_box_taps(cols[i], 1, k) for i in range(len(chans))]
-    if valid is None:
-        n = _counts_1d(h, k, dtype)[:, None] * _counts_1d(w, k, dtype)[None, :]
+    if m is None:
+        # n = n_r n_c: 1/n as a product of two 1D factors, no per-pixel division
+        nr, nc = _counts_1d(h, k, dtype), _counts_1d(w, k, dtype)
+        has_n = nr[:, None] * nc[None, :] >= need - 0.5
+        inv_n = (1.0 / nr)[:, None] * (1.0 / nc)[None, :]
     else:
         n = sums[5]
-    has_n = n >= need - 0.5
-    inv_n = 1.0 / jnp.where(has_n, n, 1.0)
+        has_n = n >= need - 0.5
+        inv_n = 1.0 / jnp.where(has_n, n, 1.0)
     mu_a, mu_b = sums[0] * inv_n, sums[1] * inv_n
     var_a = sums[2] * inv_n - mu_a * mu_a
     var_b = sums[3] * inv_n - mu_b * mu_b
     cov = sums[4] * inv_n - mu_a * mu_b
     ok = has_n & (var_a > var_floor) & (var_b > var_floor)
     val = cov * lax.rsqrt(jnp.where(ok, var_a * var_b, 1.0))
-    # materialised: consumers (thresholds, 3×3 counts) must not each recompute the horizontal pass
-    (score,) = fusion_barrier(jnp.where(ok, jnp.clip(val, -1.0, 1.0), jnp.asarray(NO_EVIDENCE, dtype)))
-    return NCCResult(score=score)
+    score = jnp.where(ok, jnp.clip(val, -1.0, 1.0), jnp.asarray(NO_EVIDENCE, dtype))
+    if materialise:
+        # consumers (thresholds, 3×3 counts) must not each recompute the horizontal pass
+        (score,) = fusion_barrier(score)
+    return score
+
+
+@functools.cache
+def _batched(k: int, need: int, masked: bool):
+    """``score(a, b, var_floor[, m])`` with a batching rule that loops over the pairs on a CPU and
+    a JVP through the plain (vectorisable) form."""
+
+    def plain(*args, materialise=True):
+        a, b, var_floor = args[:3]
+        return _score(a, b, var_floor, args[3] if masked else None, k=k, need=need, materialise=materialise)
+
+    @jax.custom_batching.custom_vmap
+    def core(*args):
+        return plain(*args)
+
+    @core.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        def sequential(*args):
+            # the loop's output is materialised anyway: each score is written straight into it
+            def body(i, out):
+                item = [lax.dynamic_index_in_dim(x, i, 0, keepdims=False) if bt else x
+                        for x, bt in zip(args, in_batched)]
+                return lax.dynamic_update_index_in_dim(out, plain(*item, materialise=False), i, 0)
+
+            return lax.fori_loop(0, axis_size, body, jnp.zeros((axis_size, *args[0].shape[-2:]), args[0].dtype))
+
+        def vectorised(*args):
+            return jax.vmap(plain, in_axes=tuple(0 if bt else None for bt in in_batched))(*args)
+
+        return lax.platform_dependent(*args, cpu=sequential, default=vectorised), True
+
+    @jax.custom_jvp
+    def score(*args):
+        return core(*args)
+
+    @score.defjvp
+    def _jvp(primals, tangents):
+        return jax.jvp(plain, primals, tangents)
+
+    return score
