@@ -41,9 +41,10 @@ INTEL_ODOM = 26915
 def intel(shared_data):
     path = shared_data / "intel" / "intel.clf.bz2"
     log = read_carmen(path)
-    t0 = time.perf_counter()
+    # process CPU time, not wall time: the other test workers share the cores
+    t0 = time.process_time()
     records = list(log)
-    elapsed = time.perf_counter() - t0
+    elapsed = time.process_time() - t0
     return {"path": path, "log": log, "records": records, "elapsed": elapsed}
 
 
@@ -460,9 +461,9 @@ def test_intel_odometry_metric(intel_odometry, shared_data):
 
 
 def test_info_intel(intel):
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     info = describe(intel["path"])
-    elapsed = time.perf_counter() - t0
+    elapsed = time.process_time() - t0
     assert info["format"] == "carmen" and info["compression"] == "bzip2"
     assert info["laser_scans"] == INTEL_SCANS and info["odometry"] == INTEL_ODOM
     recs = intel["records"]
@@ -474,7 +475,7 @@ def test_info_intel(intel):
     assert info["valid_range_m"] == pytest.approx([0.20, 26.37])
     assert json.loads(json.dumps(info))["laser_scans"] == INTEL_SCANS
     assert "laser_scans: 13631" in format_info(info)
-    assert elapsed < 30  # ~2 s on an idle machine
+    assert elapsed < 30  # CPU seconds; ~2 s measured
 
 
 def test_info_other_files(shared_data, tmp_path):
