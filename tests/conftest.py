@@ -2,6 +2,7 @@
 
 import os
 import pathlib
+import shutil
 import tempfile
 
 # Tests run in several pytest-xdist workers (pyproject addopts): on a GPU each worker must not grab
@@ -32,3 +33,9 @@ def shared_data() -> pathlib.Path:
     if not DATA.is_dir():
         pytest.skip("../shared/data is not available")
     return DATA
+
+
+def pytest_unconfigure(config):
+    """The controller (not an xdist worker) removes the run's compilation cache."""
+    if not hasattr(config, "workerinput"):
+        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
