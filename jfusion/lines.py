@@ -71,7 +71,11 @@ class LineParams:
     """Thresholds of the line extractor, in metres (angles in radians).
 
     The range noise model is σᵢ = max(``noise_abs``, ``noise_rel`` · rᵢ) at range rᵢ (the sensor
-    profile's model: the URG-04LX's ±10 mm to 1 m, then 1 %).
+    profile's model: the URG-04LX's ±10 mm to 1 m, then 1 %). The bare defaults take the SICK PLS's
+    "5 cm accuracy" as σ, three times the σ = 1.7 cm of its profile (``jfusion.scan.SICK_PLS``,
+    which reads the figure as a 3σ bound): conservative for a scanner of unknown noise, but with a
+    15 cm split threshold IEPF can leave the corner of a 0.45 m box unsplit when it lies near the
+    end of an SOI cluster. Use :meth:`for_profile` for a known sensor.
 
     Attributes:
         noise_abs: range noise std at short range (m).
@@ -149,8 +153,8 @@ class LineParams:
 
         The noise model comes from the profile; IEPF splits at 3σ.
 
-        * ``sick_pls`` (181 beams at 1°, σ = 5 cm): split 0.15 m, merge gap 0.5 m, SOI links ≤ 0.5 m
-          (the beam spacing at 28 m), ≥ 5 points, ≥ 0.15 m, corners within 0.3 m, 32 slots.
+        * ``sick_pls`` (181 beams at 1°, σ = 1.67 cm): split 5 cm, merge gap 0.5 m, SOI links
+          ≤ 0.5 m (the beam spacing at 28 m), ≥ 5 points, ≥ 0.15 m, corners within 0.3 m, 32 slots.
         * ``urg_04lx`` (682 beams at 0.35°, σ = max(1 cm, 1 % r), ≤ 5.6 m): split max(3 cm, 3 % r),
           merge gap 0.25 m, SOI links ≤ 0.25 m, ≥ 8 points, ≥ 0.10 m, corners within 0.3 m,
           64 slots.
@@ -525,7 +529,7 @@ def extract_lines_from_points(
         valid: (N,) mask; ``None`` means all valid. Invalid entries are ignored whatever they hold.
         origin: (2,) sensor position in the points' frame (m), used for the beam projection of end
             points and the orientation of normals.
-        params: thresholds; the SICK PLS defaults when ``None``.
+        params: thresholds; ``LineParams()`` (σ = 5 cm) when ``None``.
 
     Returns:
         :class:`Segments` with ``params.capacity`` slots, in beam order.
@@ -625,7 +629,7 @@ def extract_lines(scan: LaserScan, params: LineParams | None = None) -> Segments
 
     Args:
         scan: the scan (concrete arrays: this runs outside ``jit``).
-        params: thresholds; ``None`` for the SICK PLS defaults (use
+        params: thresholds; ``None`` for ``LineParams()`` (σ = 5 cm; use
             ``LineParams.for_profile(profile)`` for other sensors).
 
     Returns:

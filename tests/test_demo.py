@@ -42,6 +42,9 @@ def test_demo_report_meets_system1_figures(demo_out):
     assert r["occupancy"]["peak_error_m"] <= 0.10
     assert r["scan_match"]["trans_error_m"] <= 0.01
     assert r["scan_match"]["rot_error_deg"] <= 0.2
+    # the image stage's motion: the scan match refined photometrically (~0.1 mm, 0.001° here)
+    assert r["motion"]["refined"]
+    assert r["motion"]["trans_error_m"] <= 0.001 and r["motion"]["rot_error_deg"] <= 0.01
     assert r["timing"]["pipeline_ms"] > 0 and r["timing"]["compile_s"] >= 0
 
 
@@ -77,20 +80,35 @@ def test_despeckle_and_majority_fill_against_loops():
     assert not np.asarray(_despeckle(jnp.asarray(block), 4, jnp.asarray(ev)))[3, 3]
 
 
+_SEEDS_SCRIPT = """
+import json, sys
+from jfusion import sim
+from jfusion.pipelines._demo import evaluate_two_cubes, simulate_two_cubes, _two_cubes_scans
+from jfusion.pipelines._structure import StructureConfig, scene_structure
+world, _, _, frame1, frame2 = simulate_two_cubes(seed=0)
+config = StructureConfig()
+for seed in range(8):
+    scan1, scan2 = _two_cubes_scans(world, seed)
+    result = scene_structure(scan1, frame1.gray, scan2, frame2.gray, rig=world.rig, camera1=world.camera, config=config)
+    print(json.dumps(dict(seed=seed, **evaluate_two_cubes(world, frame1, frame2, result, config=config))), flush=True)
+"""
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [1, 4])
-def test_other_seeds_meet_the_floors(seed, tmp_path):
-    # the CLI (float32) on scan-noise seeds that missed a floor before: seed 1 had recall 0.849
-    # before the majority fill, seed 4 a 0.143 m peak error before votes covered the occluded extent
-    proc = subprocess.run(
-        [sys.executable, "-m", "jfusion._cli", "demo", "--seed", str(seed), "--out", str(tmp_path)],
-        capture_output=True, text=True, timeout=900,
-    )
+def test_seeds_0_to_7_meet_the_contract():
+    # one process like the CLI (float32, compiled once), scan-noise seeds 0-7. Before: seed 1 had
+    # recall 0.849 (no majority fill), seed 4 a 0.143 m peak error (votes on faces only), seed 5
+    # lost a cube face to the 5 cm line noise model (match 1.06 cm) and, with the face back, had
+    # 2.6 % false alarms from its 0.91 cm laser-only match (no photometric refinement)
+    proc = subprocess.run([sys.executable, "-c", _SEEDS_SCRIPT], capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    r = json.loads((tmp_path / "report.json").read_text())
-    assert r["seed"] == seed
-    assert r["floating_obstacle"]["recall"] >= 0.85
-    assert r["false_alarm_rate"] <= 0.02
-    assert r["floor_obstacle"]["flagged_fraction"] <= 0.05
-    assert r["occupancy"]["peak_error_m"] <= 0.10
-    assert r["scan_match"]["trans_error_m"] <= 0.01 and r["scan_match"]["rot_error_deg"] <= 0.2
+    reports = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert [r["seed"] for r in reports] == list(range(8))
+    for r in reports:
+        where = f"seed {r['seed']}"
+        assert r["floating_obstacle"]["recall"] >= 0.85, where
+        assert r["false_alarm_rate"] <= 0.02, where
+        assert r["floor_obstacle"]["flagged_fraction"] <= 0.05, where
+        assert r["occupancy"]["peak_error_m"] <= 0.10, where
+        assert r["scan_match"]["trans_error_m"] <= 0.01 and r["scan_match"]["rot_error_deg"] <= 0.2, where
+        assert r["motion"]["refined"] and r["motion"]["trans_error_m"] <= 0.001, where

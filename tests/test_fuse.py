@@ -41,8 +41,10 @@ def test_fuse_runs_system1_on_consecutive_pairs(two_cubes_folder, tmp_path):
     assert report["frames"] == 2 and len(report["pairs"]) == 1
     assert report["unmatched_scans"] == [] and report["unmatched_images"] == []
     pair = report["pairs"][0]
-    est = np.asarray(pair["motion_xytheta"])
-    assert np.hypot(*(est[:2] - truth[:2])) < 0.02 and abs(est[2] - truth[2]) < np.radians(0.5)
+    for key in ("scan_match_xytheta", "motion_xytheta"):  # the laser's match; the motion the images used
+        est = np.asarray(pair[key])
+        assert np.hypot(*(est[:2] - truth[:2])) < 0.02 and abs(est[2] - truth[2]) < np.radians(0.5), key
+    assert isinstance(pair["motion_refined"], bool)
     assert pair["inconsistent_pixels"] > 1000 and pair["occupancy_votes"] > 0
     assert (tmp_path / "out" / "pair_0000_consistency.png").stat().st_size > 0
 

@@ -238,21 +238,41 @@ def test_empty_and_all_invalid_scans():
         assert np.all(np.asarray(seg.endpoints) == 0)
 
 
-def test_two_cubes_room():
-    """jfusion.sim's System 1 room: the front and side walls and the floor cube's faces."""
+@pytest.mark.parametrize("seed", range(8))
+def test_two_cubes_room(seed):
+    """jfusion.sim's System 1 room, from both robot poses: exactly the visible pieces.
+
+    The floor cube hides the middle of the front wall, which is seen as two pieces (1.4 m apart,
+    more than ``merge_gap``: they stay two), and shows two faces (yaw 20°) meeting at a corner.
+    With ``LineParams()``'s σ = 5 cm (3× the simulated 1.7 cm) the cube's second face was lost on
+    seed 5 at pose 2: an SOI cut left 3 of its points on the first face's cluster, IEPF's chord
+    passed 14 cm from the corner (split threshold 15 cm) and the remaining 4 points were too few.
+    """
     world = sim.two_cubes()
-    scan = sim.simulate_scan(world.scene, world.T_world_laser(0), world.profile, key=jax.random.key(0))
-    seg = extract_lines(scan)
-    ep = np.asarray(seg.endpoints)[np.asarray(seg.valid)]
+    prm = LineParams.for_profile(world.profile)
     (x0, y0), (x1, y1), _ = world.room
-    front = [e for e in ep if np.all(np.abs(e[:, 0] - x1) < 0.06)]
-    sides = [e for e in ep if np.all(np.abs(np.abs(e[:, 1]) - y1) < 0.06)]
-    # the floor cube hides part of the front wall; its outer ends are the room's corners (4.5, ±2.5)
-    assert 1 <= len(front) <= 2 and len(sides) == 2
-    ys = np.concatenate([e[:, 1] for e in front])
-    np.testing.assert_allclose([ys.min(), ys.max()], [y0, y1], atol=0.03)
-    cube = [e for e in ep if np.linalg.norm(e.mean(axis=0) - [2.4, -0.45]) < 0.5]
-    assert 1 <= len(cube) <= 2
+    for pose, key in enumerate(jax.random.split(jax.random.PRNGKey(seed))):
+        scan = sim.simulate_scan(world.scene, world.T_world_laser(pose), world.profile, key=key)
+        seg = extract_lines(scan, prm)
+        T = world.T_world_laser(pose)
+        ep = np.asarray(seg.endpoints)[np.asarray(seg.valid)]
+        ep = np.asarray(T.apply(jnp.concatenate([ep, jnp.zeros(ep.shape[:-1] + (1,))], axis=-1)))[..., :2]
+        front = [e for e in ep if np.all(np.abs(e[:, 0] - x1) < 0.06)]
+        sides = [e for e in ep if np.all(np.abs(np.abs(e[:, 1]) - y1) < 0.06)]
+        cube = [e for e in ep if np.linalg.norm(e.mean(axis=0) - [2.4, -0.45]) < 0.5]
+        assert len(front) == 2 and len(sides) == 2 and len(cube) == 2, (pose, len(front), len(sides), len(cube))
+        assert len(ep) == 6
+        # the front pieces' outer ends are the room's corners (4.5, ±2.5)
+        ys = np.concatenate([e[:, 1] for e in front])
+        np.testing.assert_allclose([ys.min(), ys.max()], [y0, y1], atol=0.03)
+        # the cube's faces meet at its corner nearest the sensor
+        c = np.asarray(world.cubes["floor_cube"][0][:2])
+        yaw = world.cubes["floor_cube"][2]
+        corners = c + 0.25 * np.array([[math.cos(yaw + a) - math.sin(yaw + a), math.sin(yaw + a) + math.cos(yaw + a)]
+                                       for a in (0, math.pi / 2, math.pi, 3 * math.pi / 2)])
+        shared = cube[0][1]
+        np.testing.assert_allclose(shared, cube[1][0])
+        assert np.min(np.linalg.norm(corners - shared, axis=1)) < 0.05
 
 
 # ------------------------------------------------------------------------------------------------

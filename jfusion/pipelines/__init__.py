@@ -29,6 +29,7 @@ from ._structure import (
     StructureConfig as StructureConfig,
     StructureResult as StructureResult,
     image_stage as image_stage,
+    refine_motion as refine_motion,
     scene_structure as scene_structure,
 )
 
@@ -37,6 +38,7 @@ __all__ = [
     "StructureResult",
     "scene_structure",
     "image_stage",
+    "refine_motion",
     "GridMesh",
     "grid_mesh",
     "delaunay_grid_mesh",

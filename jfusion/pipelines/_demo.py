@@ -15,7 +15,9 @@ Report definitions (all pixels are image-1 pixels; "decided" = the NCC had evide
 * ``occupancy.peak_error_m``: distance in the floor plane from the occupancy grid's strongest peak
   (maximum of the grid smoothed by a Gaussian of ``peak_sigma_m``, moved to the vote-weighted
   centroid of the cells within ``peak_radius_m``) to the centre of the floating cube's footprint.
-* ``scan_match.*``: the estimated T_laser1_laser2 against the true motion.
+* ``scan_match.*``: the scan matcher's (laser only) T_laser1_laser2 against the true motion.
+* ``motion.*``: the T_laser1_laser2 the image stage used (the scan match refined photometrically,
+  when ``motion.refined``) against the true motion.
 """
 
 from __future__ import annotations
@@ -40,12 +42,18 @@ PEAK_SIGMA_M = 0.1
 PEAK_RADIUS_M = 0.3
 
 
-def simulate_two_cubes(*, seed: int = 0, supersample: int = 2):
-    """The two_cubes world, its two noisy SICK scans and two rendered frames (with ground truth)."""
-    world = sim.two_cubes()
+def _two_cubes_scans(world, seed: int):
+    """The two noisy SICK scans of two_cubes for a noise seed (the images do not depend on it)."""
     k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
     scan1 = sim.simulate_scan(world.scene, world.T_world_laser(0), world.profile, key=k1, timestamp=0.0)
     scan2 = sim.simulate_scan(world.scene, world.T_world_laser(1), world.profile, key=k2, timestamp=1.0)
+    return scan1, scan2
+
+
+def simulate_two_cubes(*, seed: int = 0, supersample: int = 2):
+    """The two_cubes world, its two noisy SICK scans and two rendered frames (with ground truth)."""
+    world = sim.two_cubes()
+    scan1, scan2 = _two_cubes_scans(world, seed)
     frame1 = sim.render(world.scene, world.camera, world.T_world_camera(0), supersample=supersample)
     frame2 = sim.render(world.scene, world.camera, world.T_world_camera(1), supersample=supersample)
     return world, scan1, scan2, frame1, frame2
@@ -112,9 +120,14 @@ def evaluate_two_cubes(world, frame1, frame2, result: StructureResult, *, config
         return float((num & den).sum() / d) if d else None
 
     T_true = world.T_world_robot(0).inverse() @ world.T_world_robot(1)
-    est, truth = np.asarray(se2_xytheta(result.match.T)), np.asarray(se2_xytheta(T_true))
-    trans_err = float(np.hypot(*(est[:2] - truth[:2])))
-    rot_err = float(np.degrees(abs(float(wrap_angle(est[2] - truth[2])))))
+    truth = np.asarray(se2_xytheta(T_true))
+
+    def errors(T):
+        est = np.asarray(se2_xytheta(T))
+        return est, float(np.hypot(*(est[:2] - truth[:2]))), float(np.degrees(abs(float(wrap_angle(est[2] - truth[2])))))
+
+    est, trans_err, rot_err = errors(result.match.T)
+    used, used_trans, used_rot = errors(result.motion)
 
     centre_w = np.asarray(world.cubes["floating_cube"][0], dtype=float)
     centre_l1 = np.asarray(world.T_world_laser(0).inverse().apply(jnp.asarray(centre_w)))[:2]
@@ -156,6 +169,12 @@ def evaluate_two_cubes(world, frame1, frame2, result: StructureResult, *, config
             "hausdorff_m": float(result.match.hausdorff),
             "converged": bool(result.match.converged),
             "result": result.match.message,
+        },
+        "motion": {
+            "trans_error_m": used_trans,
+            "rot_error_deg": used_rot,
+            "estimate_xytheta": used.tolist(),
+            "refined": bool(result.motion_refined),
         },
         "segments": {"scan1": int(result.segments1.n_valid), "scan2": int(result.segments2.n_valid)},
         "inconsistent_pixels": int(inc.sum()),
@@ -201,13 +220,15 @@ def run_demo(*, out: str | None = None, seed: int = 0, as_json: bool = False) ->
     if as_json:
         print(json.dumps(report, indent=2))
     else:
-        fo, sm, oc = report["floating_obstacle"], report["scan_match"], report["occupancy"]
+        fo, sm, oc, mo = report["floating_obstacle"], report["scan_match"], report["occupancy"], report["motion"]
 
         def f(x, spec):
             return "n/a" if x is None else format(x, spec)
 
         print("jfusion demo: System 1 on two_cubes (synthetic, exact ground truth)")
         print(f"  scan match     : {sm['trans_error_m'] * 100:.2f} cm, {sm['rot_error_deg']:.3f} deg ({sm['result']})")
+        how = "photometric refinement" if mo["refined"] else "scan match, refinement not accepted"
+        print(f"  motion used    : {mo['trans_error_m'] * 100:.3f} cm, {mo['rot_error_deg']:.4f} deg ({how})")
         print(f"  floating cube  : recall {f(fo['recall'], '.3f')} over {fo['decided_pixels']} decided pixels")
         print(f"  false alarms   : {f(report['false_alarm_rate'], '.4f')} of correctly modelled pixels")
         print(f"  standing cube  : {f(report['floor_obstacle']['flagged_fraction'], '.4f')} flagged")

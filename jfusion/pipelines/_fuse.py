@@ -33,8 +33,10 @@ def fuse_recording(recording, *, out=None, tolerance: float = 0.05, max_pairs: i
     ``out/pair_NNNN_consistency.png``.
 
     Returns:
-        a report: per pair the motion (x, y, θ), its result code and Hausdorff distance, the number of
-        inconsistent pixels and the occupancy votes; plus the pairing diagnostics.
+        a report: per pair the motion (x, y, θ) the image stage used (the scan match, refined
+        photometrically when ``motion_refined``), the scan match's own motion, result code and
+        Hausdorff distance, the number of inconsistent pixels and the occupancy votes; plus the
+        pairing diagnostics.
 
     Raises:
         InputError: the recording has no camera model, extrinsic or laser height, or fewer than two
@@ -56,7 +58,9 @@ def fuse_recording(recording, *, out=None, tolerance: float = 0.05, max_pairs: i
         rows.append({
             "scan1": int(s1), "scan2": int(s2), "image1": int(i1), "image2": int(i2),
             "time1": float(recording.scan_times[s1]), "time2": float(recording.scan_times[s2]),
-            "motion_xytheta": np.asarray(se2_xytheta(res.match.T)).tolist(),
+            "motion_xytheta": np.asarray(se2_xytheta(res.motion)).tolist(),
+            "motion_refined": bool(res.motion_refined),
+            "scan_match_xytheta": np.asarray(se2_xytheta(res.match.T)).tolist(),
             "match_result": res.match.message, "hausdorff_m": float(res.match.hausdorff),
             "inconsistent_pixels": int(np.asarray(res.inconsistent).sum()),
             "decided_pixels": int(np.asarray(res.evidence).sum()),

@@ -1,9 +1,19 @@
 """System 1: scene structure from range + vision.
 
 Two laser scans and two images of a robot at times t₁ and t₂ → line segments → floor + wall model of
-scan 1 → robot motion by Hausdorff-smoothed scan matching → image 2 warped into image 1 through the
-model → per-pixel NCC marks where the model is wrong (what the laser cannot see) → epipolar search
-votes those pixels into a 2D occupancy grid.
+scan 1 → robot motion by Hausdorff-smoothed scan matching, refined photometrically through the
+model → image 2 warped into image 1 through the model → per-pixel NCC marks where the model is wrong
+(what the laser cannot see) → epipolar search votes those pixels into a 2D occupancy grid.
+
+The photometric refinement is this library's addition to the paper's pipeline. Matching two noisy
+segment sets is limited by the line fits of both scans: on two_cubes (SICK PLS, σ = 1.7 cm) the
+matcher's translation error is 0.42 cm RMS over 32 noise seeds, at the Cramér–Rao bound of the two
+scans (0.29 cm for one scan against a perfect map, × √2), and 0.7–0.9 cm in the tail. Near the
+camera the floor moves by f·|Δt|/Z ≈ 3 px per centimetre there, enough for the 9 × 9 NCC to flag
+correctly modelled floor (false alarms 2.6 % at 0.9 cm, 0.5 % at the true motion). The model already
+predicts image 2 from image 1 for every motion, so the three motion parameters are refined by robust
+photometric least squares over a sparse pixel grid (:func:`refine_motion`), which brings the error
+to ~0.1 mm, and the image stage runs with that motion; ``match`` keeps the laser-only estimate.
 
 Line extraction is host-side NumPy (discrete split-and-merge); the matcher and the whole image stage
 (ray-cast, warp, NCC, threshold, epipolar voting) are jit-compiled JAX, compiled once per image size
@@ -15,23 +25,26 @@ Based on: the range + vision scene-structure paper (``shared/seeds/range-visual-
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
 from ..cameras import AbstractCamera
 from ..errors import InputError, ShapeError
-from ..geometry import SE2, SE3, lift_se2
-from ..kernels import GridSpec, VoteResult, camera_rays, epipolar_vote, ncc, warp
+from ..geometry import SE2, SE3, lift_se2, se2_xytheta
+from ..kernels import GridSpec, VoteResult, bilinear, camera2_pose, camera_rays, epipolar_vote, ncc, raycast, warp
 from ..lines import LineParams, Segments, extract_lines
 from ..model import LocalModel
 from ..registration import AnnealSchedule, RegistrationResult2D, match_hausdorff
-from ..scan import LaserScan, Rig
+from ..registration._plicp import SmallNormal
+from ..scan import SICK_PLS, LaserScan, Rig
 
-__all__ = ["StructureConfig", "StructureResult", "scene_structure", "image_stage"]
+__all__ = ["StructureConfig", "StructureResult", "scene_structure", "image_stage", "refine_motion"]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -39,12 +52,23 @@ class StructureConfig:
     """Options of the System 1 pipeline.
 
     Attributes:
-        lines: line-extraction thresholds; ``None`` → defaults of the scan's profile (SICK PLS).
+        lines: line-extraction thresholds; ``None`` → ``LineParams.for_profile(SICK_PLS)``, the
+            noise model of System 1's scanner (σ = 1.7 cm; the bare ``LineParams()`` assumes
+            σ = 5 cm, which lets IEPF keep a 0.45 m box face's corner unsplit when it lies near
+            the end of an SOI cluster, and then drops the face).
         match_schedule: annealing stages of the scan matcher (:func:`jfusion.registration.match_hausdorff`).
             The default, three stages (τ = 0.4, 0.1, 0.02 m), needs ~28 Levenberg–Marquardt steps
             where the matcher's own four-stage default needs ~52, with the same poses on two_cubes
             (seeds 0–15 within 0.003 mm; seeds 0–7 converge from guesses up to ±0.4 m / ±10° off).
         match_tol: ``rtol`` = ``atol`` of each stage's solve (m, rad).
+        refine_motion: refine the scan match's motion photometrically (:func:`refine_motion`).
+        refine_stride: pixels of image 1 whose row and column are multiples of this take part.
+        refine_scale: intensity scale c of the refinement's robust (Geman–McClure) loss.
+        refine_steps: most Gauss–Newton steps of the refinement.
+        refine_tol: ``rtol`` = ``atol`` of the refinement (m, rad).
+        refine_max_shift, refine_max_turn: the refined motion is accepted only within this
+            distance (m) and angle (rad) of the scan match (several σ of the matcher's error);
+            otherwise the scan match is kept.
         ncc_window: odd NCC window side (px).
         ncc_threshold: a pixel with evidence is inconsistent when NCC < this.
         var_floor: window variance floor of the NCC (intensities in [0, 1]).
@@ -74,6 +98,13 @@ class StructureConfig:
     lines: LineParams | None = None
     match_schedule: AnnealSchedule = AnnealSchedule(temperatures=(0.4, 0.1, 0.02), loss_scales=(1.0, 0.3, 0.05))
     match_tol: float = 1e-5
+    refine_motion: bool = True
+    refine_stride: int = 8
+    refine_scale: float = 0.05
+    refine_steps: int = 15
+    refine_tol: float = 1e-4
+    refine_max_shift: float = 0.05
+    refine_max_turn: float = math.radians(1.0)
     ncc_window: int = 9
     ncc_threshold: float = 0.5
     var_floor: float = 1e-4
@@ -103,8 +134,11 @@ class StructureResult(eqx.Module):
     Attributes:
         segments1, segments2: line segments of scans 1 and 2 (laser frames).
         model: floor + walls of scan 1 (laser-1 frame).
-        match: the scan match; ``match.T`` is ``T_laser1_laser2`` in SE(2).
-        T_laser1_laser2: the motion lifted to SE(3).
+        match: the scan match (laser only); ``match.T`` is its ``T_laser1_laser2`` in SE(2).
+        motion: the ``T_laser1_laser2`` in SE(2) the image stage used: ``match.T`` refined
+            photometrically when ``motion_refined``, else ``match.T``.
+        motion_refined: whether the photometric refinement was run and accepted.
+        T_laser1_laser2: ``motion`` lifted to SE(3).
         warped: (H, W) image 2 resampled into image 1's pixels through the model.
         warp_valid: (H, W) pixels whose warp is defined (hit, in image 2, not occluded).
         model_depth: (H, W) distance along camera 1's ray to the model (m, inf on a miss).
@@ -118,6 +152,8 @@ class StructureResult(eqx.Module):
     segments2: Segments
     model: LocalModel
     match: RegistrationResult2D
+    motion: SE2
+    motion_refined: Bool[Array, ""]
     T_laser1_laser2: SE3
     warped: Float[Array, "h w"]
     warp_valid: Bool[Array, "h w"]
@@ -182,10 +218,101 @@ def _device_part(seg1, seg2, odometry, image1, image2, camera1, camera2, rig, ra
     match = match_hausdorff(
         seg1, seg2, init=odometry, schedule=config.match_schedule, rtol=config.match_tol, atol=config.match_tol
     )
-    T = lift_se2(match.T)
     model = LocalModel.from_lines(seg1, laser_height=rig.laser_height)
+    if config.refine_motion:
+        motion, refined = _refine_motion(match.T, model, image1, image2, camera1, camera2, rig, rays1, config)
+    else:
+        motion, refined = match.T, jnp.zeros((), bool)
+    T = lift_se2(motion)
     wr, nc, inconsistent, votes = _image_stage(image1, image2, model, camera1, camera2, rig, T, rays1, config)
-    return match, T, model, wr.warped, wr.valid, wr.hit.depth, nc.ncc, nc.evidence, inconsistent, votes
+    return match, motion, refined, T, model, wr.warped, wr.valid, wr.hit.depth, nc.ncc, nc.evidence, inconsistent, votes
+
+
+def _photometric_residuals(y, args):
+    """rᵢ = ψ(I₂(π₂(T_camera2_laser1(y) Pᵢ)) − I₁(pᵢ)), ψ(r) = r / √(1 + r²/c²); 0 where invalid."""
+    P, valid, i1, image2, camera2, rig, c = args
+    _, T_l1_c2 = camera2_pose(rig, lift_se2(SE2.from_xy_theta(y[0], y[1], y[2])))
+    uv, ok = camera2.project(T_l1_c2.inverse().apply(P))
+    r = bilinear(image2, uv[:, 0], uv[:, 1]) - i1
+    r = jnp.where(valid & ok, r, 0.0)
+    return r / jnp.sqrt(1.0 + (r / c) ** 2)
+
+
+def _refine_motion(T0: SE2, model, image1, image2, camera1, camera2, rig, rays1, config):
+    """:func:`refine_motion` inside a trace: (refined or start motion, accepted)."""
+    s = config.refine_stride
+    T_l1_c1 = rig.T_camera_laser.inverse()
+    R1, c1 = T_l1_c1.rotation().as_matrix(), T_l1_c1.translation()
+    d = rays1[::s, ::s].reshape(-1, 3) @ R1.T
+    hit = jax.vmap(lambda di: raycast(model, c1, di))(d)
+    i1 = image1[::s, ::s].reshape(-1)
+    y0 = se2_xytheta(T0)
+    dtype = jnp.result_type(y0.dtype, image1.dtype)
+    y0 = y0.astype(dtype)
+    args = (hit.point.astype(dtype), hit.valid, i1.astype(dtype), image2.astype(dtype), camera2, rig,
+            jnp.asarray(config.refine_scale, dtype))
+    solver = optx.GaussNewton(rtol=config.refine_tol, atol=config.refine_tol, linear_solver=SmallNormal())
+    sol = optx.least_squares(
+        _photometric_residuals, solver, y0, args=args, max_steps=config.refine_steps, throw=False
+    )
+    y = sol.value
+    dy = y - y0
+    r0, r1 = _photometric_residuals(y0, args), _photometric_residuals(y, args)
+    ok = (
+        ((sol.result == optx.RESULTS.successful) | (sol.result == optx.RESULTS.max_steps_reached))
+        & jnp.all(jnp.isfinite(y))
+        & (jnp.sum(r1 * r1) <= jnp.sum(r0 * r0))
+        & (jnp.hypot(dy[0], dy[1]) <= config.refine_max_shift)
+        & (jnp.abs(dy[2]) <= config.refine_max_turn)
+    )
+    y = jnp.where(ok, y, y0)
+    return SE2.from_xy_theta(y[0], y[1], y[2]), ok
+
+
+def refine_motion(
+    T_laser1_laser2: SE2,
+    model: LocalModel,
+    image1,
+    image2,
+    *,
+    rig: Rig,
+    camera1: AbstractCamera,
+    camera2: AbstractCamera | None = None,
+    config: StructureConfig = StructureConfig(),
+) -> tuple[SE2, Bool[Array, ""]]:
+    """Refine a planar motion by robust photometric least squares through the local model.
+
+    For the pixels pᵢ of image 1 on a grid of stride ``config.refine_stride`` whose ray hits the
+    model at Pᵢ (laser-1 frame, independent of the motion), minimise over y = (x, y, θ)
+
+        ½ Σᵢ ρ(I₂(π₂(T_camera2_laser1(y) Pᵢ)) − I₁(pᵢ)),   ρ(r) = r² / (1 + r²/c²)
+
+    (Geman–McClure at intensity scale c = ``config.refine_scale``: pixels where the model is
+    wrong — an obstacle the laser missed, occlusion from camera 2 — stop pulling once their
+    residual exceeds a few c), with optimistix Gauss–Newton (closed-form 3 × 3 normal equations)
+    from the given motion. Bilinear sampling gives a basin of a few pixels of image motion; the
+    scan match starts within ~3 px. The refined motion is returned only when the solve converged
+    (or used all its steps) to a finite motion with a cost no higher than the start's, within
+    ``refine_max_shift`` / ``refine_max_turn`` of it; otherwise the start.
+
+    Args:
+        T_laser1_laser2: the starting motion (the scan match), SE(2).
+        model: local model of scan 1 (laser-1 frame).
+        image1, image2: (H, W) grey images in [0, 1] at t₁ and t₂.
+        rig: the laser–camera rig.
+        camera1, camera2: the cameras at t₁ and t₂ (``camera2`` defaults to ``camera1``).
+        config: the ``refine_*`` options.
+
+    Returns:
+        (motion, accepted): the refined ``T_laser1_laser2`` in SE(2) and whether it was accepted.
+    """
+    camera2 = camera1 if camera2 is None else camera2
+    im1 = _gray(image1, "image1", camera1)
+    im2 = _gray(image2, "image2", camera2)
+    return _refine_motion_jit(T_laser1_laser2, model, im1, im2, camera1, camera2, rig, _rays(camera1), config)
+
+
+_refine_motion_jit = eqx.filter_jit(_refine_motion)
 
 
 def _image_stage(image1, image2, model, camera1, camera2, rig, T_laser1_laser2, rays1, config):
@@ -254,7 +381,7 @@ def scene_structure(
     camera2 = camera1 if camera2 is None else camera2
     im1 = _gray(image1, "image1", camera1)
     im2 = _gray(image2, "image2", camera2)
-    params = config.lines
+    params = LineParams.for_profile(SICK_PLS) if config.lines is None else config.lines
     seg1 = extract_lines(scan1, params)
     seg2 = extract_lines(scan2, params)
     found1, found2 = bool(np.any(np.asarray(seg1.valid))), bool(np.any(np.asarray(seg2.valid)))
@@ -264,14 +391,15 @@ def scene_structure(
     h = np.asarray(rig.laser_height)
     if not np.all(h > 0):
         raise InputError(f"rig.laser_height: must be > 0, got {h}")
-    match, T, model, warped, warp_valid, model_depth, consistency, evidence, inconsistent, votes = _device_part(
-        seg1, seg2, odometry, im1, im2, camera1, camera2, rig, _rays(camera1), config
-    )
+    (match, motion, refined, T, model, warped, warp_valid, model_depth, consistency, evidence, inconsistent,
+     votes) = _device_part(seg1, seg2, odometry, im1, im2, camera1, camera2, rig, _rays(camera1), config)
     return StructureResult(
         segments1=seg1,
         segments2=seg2,
         model=model,
         match=match,
+        motion=motion,
+        motion_refined=refined,
         T_laser1_laser2=T,
         warped=warped,
         warp_valid=warp_valid,
