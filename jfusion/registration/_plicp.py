@@ -41,19 +41,16 @@ an amplitude of ~10⁻⁵ m, seen on noisy scans). The whole match is a pure JAX
 shapes: it jits and vmaps over scan pairs (each round of a vmapped batch costs about as much as a
 round of one pair on a CPU: the rounds are short sequences of small kernels).
 
-**Covariance.** Censi's closed form (ICRA 2007) for the weighted Gauss–Newton estimate: reading
-z_k of either scan has variance s² v_k, v_k = (σ(z_k)/σ(0))² from the sensor's noise model
-(``range_noise``, e.g. the URG-04LX's 1 % of range beyond 1 m; v ≡ 1 without one). With the
-pose-step weights W_j (inliers, robust loss), H = Σ W_j J_jᵀ J_j (J_j = ∂r_j/∂(x, y, θ)) and
-g_jk = ∂r_j/∂z_k the derivative of residual j with respect to every reading (the moving point's
-own range, and the reference beams of its line fit, in closed form: :func:`_line_jacobians`),
+**Covariance.** Censi's closed form (ICRA 2007) in its Gauss–Newton form: with H = Σ J_jᵀ J_j
+(J_j = ∂r_j/∂(x, y, θ)) and g_jk = ∂r_j/∂z_k the derivative of residual j with respect to every
+range reading z_k of both scans (the moving point's own range, and the reference beams of its
+line fit, in closed form: :func:`_line_jacobians`),
 
-    Σ_T = s² H⁻¹ (Σ_k B_k B_kᵀ) H⁻¹,    B_k = Σ_j W_j J_jᵀ g_jk √v_k,
+    Σ_T = H⁻¹ (Σ_k B_k B_kᵀ) H⁻¹ σ²,    B_k = Σ_j J_jᵀ g_jk,
 
 which accounts for reference noise shared by neighbouring residuals (the plain σ² H⁻¹ is
-over-confident by 2–5× on noisy scans). The scale is estimated from the inlier residuals, each
-normalised by its own predicted variance σ_j² = Σ_k g_jk² v_k: ŝ² = Σ (r_j²/σ_j²) / (m − 3).
-**Degeneracy** (a corridor: one direction unobservable) is
+over-confident by 2–5× on noisy scans). The range noise σ² is estimated from the inlier residuals,
+σ̂² = Σ r_j² / Σ_j ‖g_j‖² · m/(m − 3). **Degeneracy** (a corridor: one direction unobservable) is
 judged on the information matrix with θ scaled by the RMS radius of the inliers (unitless):
 λ_min < ``degeneracy_ratio`` · λ_max is flagged ``degenerate``; the covariance then stays finite
 (``max_variance`` along directions without information), huge along the unobservable one.
@@ -80,7 +77,7 @@ from .. import geometry
 from .._smallops import dot as _dot
 from ..losses import AbstractLoss, HuberLoss
 from ..errors import InputError
-from ..scan import LaserScan, SensorProfile
+from ..scan import LaserScan
 from ._result import RESULTS, RegistrationResult2D
 
 __all__ = ["PLICPConfig", "ReferenceLines", "SmallNormal", "plicp", "reference_lines"]
@@ -171,10 +168,6 @@ class PLICPConfig(eqx.Module):
         degeneracy_window: beams on each side of the wide line fits used for that test.
         max_variance: variance given to directions without information (m², rad²; finite, and
             small enough that float32 covariances keep the informative directions).
-        range_noise: the sensor's :class:`~jfusion.scan.SensorProfile`, whose range noise σ(r)
-            (``noise_std``, relative to ``noise_abs``) weights each reading in the covariance; the
-            absolute scale is still estimated from the residuals. ``None``: the same σ for every
-            reading. The pose does not depend on it.
         prior_sigma: ``(σ_t, σ_θ)`` (m, rad) of a Gaussian prior on T about ``init`` (e.g. the
             odometry's uncertainty), or ``None`` for no prior. The data term is scaled by 1/σ̂², so
             the prior only matters along directions the scans do not constrain (a corridor).
@@ -194,7 +187,6 @@ class PLICPConfig(eqx.Module):
     degeneracy_ratio: float = eqx.field(static=True, kw_only=True, default=0.02)
     degeneracy_window: int = eqx.field(static=True, kw_only=True, default=15)
     max_variance: float = eqx.field(static=True, kw_only=True, default=1e2)
-    range_noise: SensorProfile | None = eqx.field(static=True, kw_only=True, default=None)
     loss: AbstractLoss | None = eqx.field(kw_only=True, default=HuberLoss(delta=1.345))
     solver: optx.AbstractLeastSquaresSolver = eqx.field(
         kw_only=True, default=optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=SmallNormal())
@@ -219,12 +211,6 @@ class PLICPConfig(eqx.Module):
             raise InputError(f"min_correspondences: need at least 3 to fix a 2D pose, got {self.min_correspondences}")
         if self.prior_sigma is not None and not (len(self.prior_sigma) == 2 and min(self.prior_sigma) > 0):
             raise InputError(f"prior_sigma: expected (sigma_t > 0, sigma_theta > 0), got {self.prior_sigma!r}")
-        if self.range_noise is not None and not (
-            isinstance(self.range_noise, SensorProfile) and self.range_noise.noise_abs > 0
-        ):
-            raise InputError(
-                f"range_noise: expected a SensorProfile with noise_abs > 0 or None, got {self.range_noise!r}"
-            )
         if not (self.tolerance > 0 and self.degeneracy_ratio >= 0):
             raise InputError("tolerance/degeneracy_ratio: must be > 0 and >= 0")
 
@@ -312,6 +298,46 @@ def _windows(tab, full, h: int):
     return jnp.stack([pad[k : k + n] for k in range(2 * h + 1)], axis=1)
 
 
+def _window_moments(scan: LaserScan, full, h: int) -> Float[Array, "6 n"]:
+    """The gated moment sums of :func:`reference_lines` over ``h`` beams each side, about p_i:
+    [Σ w, Σ w dx, Σ w dy, Σ w dx², Σ w dy², Σ w dx dy] with d_k = q_{i+k} − p_i.
+
+    Each sum is a chain of 2h + 1 shifted slices of one padded copy of the scan: elementwise work
+    along the scan that XLA vectorises (the reductions over an (n, 2h + 1) window table cost ~2×
+    more at h = 15). The chains are written into one (6, n) buffer, which XLA materialises (it
+    would otherwise refit them inside every consumer: a concatenate or gather)."""
+    n = scan.ranges.shape[0]
+    pad = _shifted(_beam_table(scan), full, h)
+    qx, qy, ok_k = pad[:, 0] * pad[:, 1], pad[:, 0] * pad[:, 2], pad[:, 3] > 0.5
+    r, valid = pad[h : h + n, 0], scan.valid
+    px, py = qx[h : h + n], qy[h : h + n]
+    c4r = 4.0 * jnp.abs(scan.angle_increment) * r
+    sums = [jnp.zeros_like(r)] * 6
+    for k in range(2 * h + 1):
+        dx, dy = qx[k : k + n] - px, qy[k : k + n] - py
+        g = 0.05 + c4r * abs(k - h)
+        w = (ok_k[k : k + n] & valid & (dx * dx + dy * dy <= g * g)).astype(r.dtype)
+        terms = (w, w * dx, w * dy, w * dx * dx, w * dy * dy, w * dx * dy)
+        sums = [a + t for a, t in zip(sums, terms)]
+    buf = jnp.zeros((6, n), r.dtype)
+    for j, v in enumerate(sums):
+        buf = buf.at[j].set(v)
+    return buf
+
+
+def _wide_normals(scan: LaserScan, full, h: int) -> Float[Array, "n 2"]:
+    """Normals of the :func:`reference_lines` fits over ``h`` beams each side (zero where a fit
+    fails), from :func:`_window_moments`: for the degeneracy test only."""
+    s0, sx, sy, sxx, syy, sxy = _window_moments(scan, full, h)
+    cnt = jnp.maximum(s0, 1.0)
+    mx, my = sx / cnt, sy / cnt
+    a, b = 2.0 * (sxy - cnt * mx * my), (sxx - cnt * mx * mx) - (syy - cnt * my * my)
+    spread = a * a + b * b > 0
+    phi = 0.5 * jnp.arctan2(jnp.where(spread, a, 0.0), jnp.where(spread, b, 1.0))
+    ok = scan.valid & (s0 >= 2) & spread
+    return jnp.where(ok[:, None], jnp.stack([-jnp.sin(phi), jnp.cos(phi)], axis=-1), 0.0)
+
+
 def reference_lines(scan: LaserScan, *, normal_window: int = 3) -> ReferenceLines:
     """The local line of every beam of a reference scan: a TLS fit over neighbours on its surface.
 
@@ -360,32 +386,20 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3) -> ReferenceLine
     return ReferenceLines(points=p, centres=c, normals=nrm, ok=ok, weights=w, extent=major)
 
 
-def _relative_variance(scan: LaserScan, profile: SensorProfile | None) -> Float[Array, " n"]:
-    """v(z) = (σ(z)/σ_abs)² of every reading under the sensor's noise model (1 without one)."""
-    if profile is None:
-        return jnp.ones_like(scan.ranges)
-    r = jnp.where(scan.valid, scan.ranges, 0.0)
-    sd = profile.noise_std(r) / profile.noise_abs
-    return (sd * sd).astype(scan.ranges.dtype)
-
-
 _CYCLE = 6  # past poses remembered to stop association cycles (see plicp's loop)
 _FAR = 1e6  # (m) stand-in position of reference beams without a line: never the nearest
 
 
 def _point_table(lines: ReferenceLines, full, window: int):
-    """(n, 2W + 1) candidate table: row k holds the reference points of beams k − W … k + W as
-    complex numbers x + iy (wrapped for full circles); beams without a line (and the beams beyond
-    the ends of open scans) sit far away."""
-    n = lines.points.shape[0]
+    """(n + 2W,) reference points as complex numbers x + iy, padded by W each side (wrapped for
+    full circles); beams without a line (and the padding of open scans) sit far away."""
     far = jnp.asarray(_FAR, lines.points.dtype)
     pts = jnp.where(lines.ok, jax.lax.complex(lines.points[:, 0], lines.points[:, 1]), jax.lax.complex(far, far))
     if window == 0:
-        return pts[:, None]
+        return pts
     pad = jnp.full((window,), jax.lax.complex(far, far))
     wrapped = jnp.concatenate([pts[-window:], pts, pts[:window]])
-    padded = jnp.where(full, wrapped, jnp.concatenate([pad, pts, pad]))
-    return jnp.stack([padded[k : k + n] for k in range(2 * window + 1)], axis=1)
+    return jnp.where(full, wrapped, jnp.concatenate([pad, pts, pad]))
 
 
 class _Projection(eqx.Module):
@@ -396,26 +410,12 @@ class _Projection(eqx.Module):
     near: Bool[Array, " m"]  # the bearing falls within the scan (± W beams)
 
 
-def _atan2(y, x):
-    """atan2(y, x) by a degree-9 odd minimax polynomial on [0, 1] and octant symmetries (error
-    below 1.2e-5 rad; XLA's CPU atan2 costs as much as the rest of the projection)."""
-    ax, ay = jnp.abs(x), jnp.abs(y)
-    hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
-    a = lo / jnp.where(hi > 0, hi, 1.0)
-    s = a * a
-    r = ((((0.0208351 * s - 0.085133) * s + 0.180141) * s - 0.3302995) * s + 0.999866) * a
-    r = jnp.where(ay > ax, 0.5 * math.pi - r, r)
-    r = jnp.where(x < 0, math.pi - r, r)
-    return jnp.where(y < 0, -r, r)
-
-
 def _project(x, p2, n: int, full, angle_min, inc, window: int) -> _Projection:
-    """Move p2 by x = (t, θ); bearing index k = round((atan2(q_y, q_x) − θ_min)/Δθ) (wrapped; the
-    fast :func:`_atan2`: an index off by one only shifts the ±W candidate window)."""
+    """Move p2 by x = (t, θ); bearing index k = round((atan2(q_y, q_x) − θ_min)/Δθ) (wrapped)."""
     c, s = jnp.cos(x[2]), jnp.sin(x[2])
     q = jnp.stack([c * p2[:, 0] - s * p2[:, 1] + x[0], s * p2[:, 0] + c * p2[:, 1] + x[1]], axis=-1)
     period = 2.0 * math.pi / jnp.abs(inc)
-    u = (_atan2(q[:, 1], q[:, 0]) - angle_min) / inc
+    u = (jnp.arctan2(q[:, 1], q[:, 0]) - angle_min) / inc
     u = u - period * jnp.round((u - 0.5 * (n - 1)) / period)
     k = jnp.round(u).astype(jnp.int32)
     k = jnp.where(full, jnp.mod(k, n), k)
@@ -426,12 +426,11 @@ def _project(x, p2, n: int, full, angle_min, inc, window: int) -> _Projection:
 def _associate(pr: _Projection, points, n: int, full, window: int):
     """Projective association of the moved points: (beam j, squared distance, found).
 
-    The candidates are one row of the (n, 2W+1) complex candidate table per point: a gather of
-    whole rows (one index per point; one complex number carries both coordinates), cheaper on a CPU
-    than 2W+1 gathered elements. The projection comes in computed (carried by the loop), so the
-    fusion over the candidates does no trigonometry."""
+    The candidates are one (2W+1)-slice of the complex point table per point: a single gather of
+    2W+1 elements (one complex number carries both coordinates). The projection comes in
+    computed (carried by the loop), so the fusion over the candidates does no trigonometry."""
     size = 2 * window + 1
-    cand = points[pr.start]  # one row gather
+    cand = points[pr.start[:, None] + jnp.arange(size, dtype=jnp.int32)[None, :]]  # one gather
     d = jax.lax.complex(pr.q[:, 0], pr.q[:, 1])[:, None] - cand
     d2 = jnp.real(d) ** 2 + jnp.imag(d) ** 2
     d2min = jnp.min(d2, axis=-1)
@@ -480,29 +479,6 @@ def _associate_at(pr: _Projection, tau, v2, points, lines3, n1, full, cfg: PLICP
     return _Association(nrm=nrm, nc=nc, r=r, inl=inl, j=j, d2=d2, found=found, count=m, rms=rms)
 
 
-class _ResidualNoise(eqx.Module):
-    var: Float[Array, " m"]  # σ_j² / s² = Σ_k g_jk² v_k
-    alpha: Float[Array, " m"]  # t · (q − c): position along the line
-    g2: Float[Array, " m"]  # ∂r/∂z of the point's own range, n · R u
-    spp: Float[Array, " m"]  # Σ_k v_k (∂φ/∂z_k)² of the line
-
-
-def _residual_noise(x, p2, u2, var2, a: _Association, stats) -> _ResidualNoise:
-    """Relative variance of every residual (its own range, and the ranges of its line's fit),
-
-        σ_j² = v_j (n·R u_j)² + Σ_k v_k (α_j ∂φ/∂z_k − n·∂c/∂z_k)²,   α_j = t·(q_j − c),
-
-    from the per-line sums ``stats`` = [t·c, Σ v ∂φ², Σ v ∂φ n·∂c, Σ v (n·∂c)²]."""
-    c, s = jnp.cos(x[2]), jnp.sin(x[2])
-    q = jnp.stack([c * p2[:, 0] - s * p2[:, 1] + x[0], s * p2[:, 0] + c * p2[:, 1] + x[1]], axis=-1)
-    ru = jnp.stack([c * u2[:, 0] - s * u2[:, 1], s * u2[:, 0] + c * u2[:, 1]], axis=-1)
-    row = stats[a.j]
-    alpha = a.nrm[:, 0] * q[:, 1] - a.nrm[:, 1] * q[:, 0] - row[:, 0]
-    g2 = _dot(a.nrm, ru)
-    var = g2 * g2 * var2 + row[:, 3] - 2.0 * alpha * row[:, 2] + alpha * alpha * row[:, 1]
-    return _ResidualNoise(var=jnp.maximum(var, 1e-6 * var2), alpha=alpha, g2=g2, spp=row[:, 1])
-
-
 def _moment_factor(p2, a: _Association, w):
     """L with L Lᵀ = M = Σ w φ φᵀ (5×5), by an unrolled LDLᵀ (M is PSD, maybe singular)."""
     nx, ny = a.nrm[:, 0], a.nrm[:, 1]
@@ -516,75 +492,84 @@ def _moment_factor(p2, a: _Association, w):
     return jnp.stack(cols, axis=1)
 
 
-def _weights(a: _Association, loss, sigma):
-    """IRLS weights of the pose step: W_j = [inlier] ρ′((r_j/σ̂)²)."""
-    w = a.inl.astype(a.r.dtype)
-    return w if loss is None else w * loss.weight(a.r / sigma)
-
-
 def _censi_covariance(
-    x, p2, sd2, lines: ReferenceLines, dphi_sd, dcn_sd, full, a: _Association, e: _ResidualNoise, w, inv_prior, scale,
-    floor_z2, null, max_variance,
+    x, scan1: LaserScan, scan2: LaserScan, lines: ReferenceLines, a: _Association, inv_prior, scale, floor_z2, null, max_variance
 ):
-    """Censi's closed-form covariance of the weighted GN estimate at pose x.
+    """Censi's closed-form covariance (GN form) and the information matrix H at pose x.
 
-    Reading k has variance s² v_k (v_k the relative variance of the noise model, s² a common scale);
-    residual j depends on its own range and on the ranges of its line (g_jk = ∂r_j/∂z_k), so
-    σ_j² = Σ_k g_jk² v_k. With the pose-step weights W_j: H = Σ_j W_j J_jᵀ J_j,
-    B_k = Σ_j W_j J_jᵀ g_jk √v_k, and without a prior Σ = s² H⁻¹ (Σ_k B_k B_kᵀ) H⁻¹,
-    s² = Σ_inliers (r_j²/σ_j²) / (m − 3). With a prior of information Λ (data scaled by 1/ŝ²),
-    A = H/ŝ² + Λ and Σ = A⁻¹ (s² Σ_k B_k B_kᵀ / ŝ⁴ + Λ) A⁻¹.
+    Without a prior Σ = σ_z² H⁻¹ (Σ_k B_k B_kᵀ) H⁻¹; with a prior of information Λ (data scaled by
+    1/s², s the inlier RMS), A = H/s² + Λ and Σ = A⁻¹ (σ_z² Σ_k B_k B_kᵀ / s⁴ + Λ) A⁻¹.
     """
     dtype = x.dtype
-    n1 = lines.points.shape[0]
-    h = dphi_sd.shape[1] // 2
     c, s = jnp.cos(x[2]), jnp.sin(x[2])
+    tab2 = _beam_table(scan2)
+    z2, u2 = tab2[:, 0], tab2[:, 1:3]
+    n1 = scan1.ranges.shape[0]
+    h = lines.weights.shape[1] // 2
+    full = _full_circle(n1, scan1.angle_increment)
+    dphi, dcn = _line_jacobians(scan1, lines, full)
+    # per reference beam [c, extent, Σ_k ∂φ², Σ_k ∂φ n·∂c, Σ_k (n·∂c)²], gathered once per point
+    per_line = jnp.stack(
+        [lines.centres[:, 0], lines.centres[:, 1], lines.extent,
+         jnp.sum(dphi * dphi, -1), jnp.sum(dphi * dcn, -1), jnp.sum(dcn * dcn, -1)], axis=-1,
+    )  # fmt: skip
+    row = per_line[a.j]
+    p2 = z2[:, None] * u2
+    q = jnp.stack([c * p2[:, 0] - s * p2[:, 1] + x[0], s * p2[:, 0] + c * p2[:, 1] + x[1]], axis=-1)
     dq = jnp.stack([-s * p2[:, 0] - c * p2[:, 1], c * p2[:, 0] - s * p2[:, 1]], axis=-1)
     J = jnp.concatenate([a.nrm, _dot(a.nrm, dq)[:, None]], axis=-1)
-    inl = a.inl.astype(dtype)
-    m = jnp.sum(inl)
-    H = (J * w[:, None]).T @ J
-    # B_l = Σ_j W_j J_jᵀ g_jl √v_l over the residuals whose line uses beam l, g_jl = α_j ∂φ_l − n·∂c_l:
-    # sum W J α and W J per line first (one segment sum), then spread them over the line's beams
-    # by 2h + 1 static shifts
-    wJ = J * w[:, None]
-    PQ = jax.ops.segment_sum(jnp.concatenate([wJ * e.alpha[:, None], wJ], axis=-1), a.j, num_segments=n1)
+    w = a.inl.astype(dtype)
+    m = jnp.sum(w)
+    J = J * w[:, None]
+    # ∂r/∂z_k of the reference beams of the line: −(t·(q − c)) ∂φ/∂z_k − n·∂c/∂z_k
+    tng = jnp.stack([-a.nrm[:, 1], a.nrm[:, 0]], axis=-1)
+    alpha = _dot(tng, q - row[:, 0:2]) * w
+    # Σ_k g1_jk² with g1_jk = α_j ∂φ_k − w_j n·∂c_k (the reference beams of residual j's line)
+    g1sq = alpha * alpha * row[:, 3] - 2.0 * alpha * w * row[:, 4] + w * w * row[:, 5]
+    g2 = _dot(a.nrm, jnp.stack([c * u2[:, 0] - s * u2[:, 1], s * u2[:, 0] + c * u2[:, 1]], axis=-1)) * w
+    rw = a.r * w
+    H = J.T @ J
+    # B_l = Σ_j J_jᵀ g_jl over the residuals whose line uses beam l: sum J α and J per line first
+    # (one segment sum), then spread them over the line's beams by 2h + 1 static shifts
+    PQ = jax.ops.segment_sum(jnp.concatenate([J * alpha[:, None], J * w[:, None]], axis=-1), a.j, num_segments=n1)
     Pj, Qj = PQ[:, :3], PQ[:, 3:]
     B1 = jnp.zeros((n1, 3), dtype)
     for k in range(2 * h + 1):
-        contrib = Pj * dphi_sd[:, k : k + 1] - Qj * dcn_sd[:, k : k + 1]  # to beam j + (k − h)
+        contrib = Pj * dphi[:, k : k + 1] - Qj * dcn[:, k : k + 1]  # to beam j + (k − h)
         B1 = B1 + _shift_rows(contrib, full, k - h)
-    B2 = wJ * (e.g2 * sd2)[:, None]
+    B2 = J * g2[:, None]
     mid = B1.T @ B1 + B2.T @ B2
-    s2 = jnp.sum(jnp.where(a.inl, a.r * a.r / e.var, 0.0)) / jnp.maximum(m - 3.0, 1.0)
-    s2 = jnp.maximum(s2, floor_z2)
+    gnorm = jnp.sum(g1sq) + jnp.sum(g2 * g2)
+    sigma2 = jnp.sum(rw * rw) / jnp.maximum(gnorm, 1e-12) * m / jnp.maximum(m - 3.0, 1.0)
     # Noise in the reference normals adds spurious information E[δφ²] j_t j_tᵀ along each line's
     # tangent (j_t = ∂J/∂φ); remove its expectation so that a direction the scene does not
-    # constrain (a corridor's axis) keeps no information: H_c = H − Σ W_j s² v_φj j_t j_tᵀ, PSD-clipped.
-    tng = jnp.stack([-a.nrm[:, 1], a.nrm[:, 0]], axis=-1)
-    jt = jnp.concatenate([tng, _dot(tng, dq)[:, None]], axis=-1)
-    Hc = H - (jt * (w * s2 * e.spp)[:, None]).T @ jt
+    # constrain (a corridor's axis) keeps no information: H_c = H − Σ σ_φ² j_t j_tᵀ, PSD-clipped.
+    sig_z2 = jnp.maximum(sigma2, floor_z2)
+    jt = jnp.concatenate([tng, _dot(tng, dq)[:, None]], axis=-1) * w[:, None]
+    var_phi = sig_z2 / jnp.maximum(row[:, 2], 1e-12)
+    Hc = H - (jt * var_phi[:, None]).T @ jt
     lam_c, V_c = jnp.linalg.eigh(Hc)
     Hc = (V_c * jnp.maximum(lam_c, 0.0)[None, :]) @ V_c.T
     # a flagged unobservable direction d (zero vector otherwise) keeps no information at all
     dn = null / jnp.maximum(jnp.linalg.norm(null), 1e-30)
     Pn = jnp.eye(3, dtype=dtype) - dn[:, None] * dn[None, :]
     Hc = Pn @ Hc @ Pn
+    sigma2 = sig_z2
     mid = Pn @ mid @ Pn
     if inv_prior is None:
-        A, mid_total = Hc, s2 * mid
+        A, mid_total = Hc, sigma2 * mid
     else:
-        sc2 = scale * scale
+        s2 = scale * scale
         prior = jnp.diag(inv_prior * inv_prior)
-        A = Hc / sc2 + prior
-        mid_total = s2 * mid / (sc2 * sc2) + prior
+        A = Hc / s2 + prior
+        mid_total = sigma2 * mid / (s2 * s2) + prior
     lam, V = jnp.linalg.eigh(A)
     keep = lam > 1e-9 * jnp.maximum(lam[-1], jnp.finfo(dtype).tiny)
     Ainv = (V * jnp.where(keep, 1.0 / jnp.where(keep, lam, 1.0), 0.0)[None, :]) @ V.T
     # directions without information: a huge (finite) variance
     unknown = (V * jnp.where(keep, 0.0, max_variance)[None, :]) @ V.T
     cov = Ainv @ mid_total @ Ainv
-    return 0.5 * (cov + cov.T) + unknown
+    return 0.5 * (cov + cov.T) + unknown, Hc, J
 
 
 def plicp(
@@ -641,12 +626,9 @@ def plicp(
     lines = jax.lax.stop_gradient(reference_lines(scan1, normal_window=cfg.normal_window))
     full = _full_circle(n1, scan1.angle_increment)
     points = _point_table(lines, full, cfg.window)
-    tab2 = _beam_table(scan2).astype(dtype)
-    p2 = jax.lax.stop_gradient(tab2[:, 0:1] * tab2[:, 1:3])
-    u2 = tab2[:, 1:3]
-    v2 = scan2.valid
-    var1, var2 = _relative_variance(scan1, cfg.range_noise), _relative_variance(scan2, cfg.range_noise)
     lines3 = jnp.concatenate([lines.normals, _dot(lines.normals, lines.centres)[:, None]], axis=-1)
+    p2 = jax.lax.stop_gradient(scan2.points().astype(dtype))
+    v2 = scan2.valid
     n_valid2 = jnp.sum(v2.astype(dtype))
     empty = (jnp.sum(lines.ok) < cfg.min_correspondences) | (n_valid2 < cfg.min_correspondences)
     sig_min = cfg.min_threshold / 3.0
@@ -670,7 +652,9 @@ def plicp(
         x, pr, tau, seen, it, _ = state
         a = jax.lax.stop_gradient(assoc(pr, tau))
         sigma = jnp.maximum(a.rms, sig_min)
-        w = _weights(a, cfg.loss, sigma)
+        w = a.inl.astype(dtype)
+        if cfg.loss is not None:
+            w = w * cfg.loss.weight(a.r / sigma)
         L = _moment_factor(p2, a, w) / sigma
         sol = optx.least_squares(
             _moment_residuals, cfg.solver, x, args=(L, x0, inv_prior), max_steps=cfg.max_solver_steps, throw=False
@@ -700,8 +684,7 @@ def plicp(
     # short-window normals fakes information along a corridor's axis)
     rad2 = jnp.sum(jnp.where(a.inl, _dot(p2, p2), 0.0)) / jnp.maximum(m, 1.0)
     S = jnp.asarray([1.0, 1.0, 0.0], dtype) + jnp.asarray([0.0, 0.0, 1.0], dtype) * jnp.sqrt(jnp.maximum(rad2, 1e-6))
-    wide = reference_lines(scan1, normal_window=cfg.degeneracy_window)
-    wide3 = jnp.where(wide.ok[:, None], wide.normals, 0.0)[a.j]
+    wide3 = _wide_normals(scan1, full, cfg.degeneracy_window)[a.j]
     nw = jnp.where(a.inl[:, None], wide3, 0.0)
     c_, s_ = jnp.cos(x[2]), jnp.sin(x[2])
     dq = jnp.stack([-s_ * p2[:, 0] - c_ * p2[:, 1], c_ * p2[:, 0] - s_ * p2[:, 1]], axis=-1)
@@ -709,18 +692,8 @@ def plicp(
     lam_s, V_s = jnp.linalg.eigh(Jw.T @ Jw)
     degenerate = lam_s[0] < cfg.degeneracy_ratio * jnp.maximum(lam_s[-1], jnp.finfo(dtype).tiny)
     null = jnp.where(degenerate, V_s[:, 0], 0.0)
-    # the covariance: per-reading noise v_k of the sensor model, through the line fits and own ranges
-    dphi, dcn = _line_jacobians(scan1, lines, full)
-    sd_win = _windows(jnp.sqrt(var1)[:, None], full, cfg.normal_window)[..., 0]
-    dphi_sd, dcn_sd = dphi * sd_win, dcn * sd_win
-    tng1 = jnp.stack([-lines.normals[:, 1], lines.normals[:, 0]], axis=-1)
-    stats = jnp.stack([_dot(tng1, lines.centres), jnp.sum(dphi_sd * dphi_sd, -1), jnp.sum(dphi_sd * dcn_sd, -1),
-                       jnp.sum(dcn_sd * dcn_sd, -1)], axis=-1)  # fmt: skip
-    noise = _residual_noise(x, p2, u2, var2, a, stats)
-    scale = jnp.maximum(a.rms, sig_min)
-    cov = _censi_covariance(
-        x, p2, jnp.sqrt(var2), lines, dphi_sd, dcn_sd, full, a, noise, _weights(a, cfg.loss, scale), inv_prior, scale,
-        sig_min * sig_min, null / S, cfg.max_variance,
+    cov, H, _ = _censi_covariance(
+        x, scan1, scan2, lines, a, inv_prior, jnp.maximum(a.rms, sig_min), sig_min * sig_min, null / S, cfg.max_variance
     )
     eye = jnp.eye(3, dtype=dtype)
     cov = jnp.where(fail, jnp.where(eye > 0, jnp.inf, 0.0), cov)
