@@ -40,8 +40,7 @@ from ..geometry import SE2, SE3, lift_se2, se2_xytheta
 from ..kernels import GridSpec, VoteResult, bilinear, camera2_pose, camera_rays, epipolar_vote, ncc, raycast, warp
 from ..lines import LineParams, Segments, extract_lines
 from ..model import LocalModel
-from ..registration import AnnealSchedule, RegistrationResult2D, match_hausdorff
-from ..registration._plicp import SmallNormal
+from ..registration import AnnealSchedule, RegistrationResult2D, SmallNormal, match_hausdorff
 from ..scan import SICK_PLS, LaserScan, Rig
 
 __all__ = ["StructureConfig", "StructureResult", "scene_structure", "image_stage", "refine_motion"]

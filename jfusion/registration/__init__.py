@@ -25,7 +25,13 @@ from ._odometry import (
     render_scan as render_scan,
     sequential_odometry as sequential_odometry,
 )
-from ._plicp import PLICPConfig as PLICPConfig, ReferenceLines as ReferenceLines, plicp as plicp, reference_lines as reference_lines
+from ._plicp import (
+    PLICPConfig as PLICPConfig,
+    ReferenceLines as ReferenceLines,
+    SmallNormal as SmallNormal,
+    plicp as plicp,
+    reference_lines as reference_lines,
+)
 from ._posegraph import (
     PoseGraph as PoseGraph,
     PoseGraphResult as PoseGraphResult,
@@ -56,6 +62,7 @@ __all__ = [
     "match_hausdorff",
     "PLICPConfig",
     "ReferenceLines",
+    "SmallNormal",
     "plicp",
     "reference_lines",
     "MATCHERS",
