@@ -195,6 +195,25 @@ def test_corridor_with_prior_uses_it_along_the_axis():
     assert math.sqrt(float(res.covariance[0, 0])) == pytest.approx(0.05, rel=0.2)
 
 
+def test_corridor_keeps_the_guess_along_the_axis():
+    """Solution remapping: the unobservable axis keeps the guess; lateral offset and heading are solved."""
+    rng = np.random.default_rng(4)
+    a = make_scan(URG_04LX, CORRIDOR, (0.0, 0.0, 0.0), rng)
+    b = make_scan(URG_04LX, CORRIDOR, (0.3, 0.1, 0.05), rng)
+    guesses = np.array([[0.05, 0.13, 0.03], [0.55, 0.07, 0.07], [0.3, 0.1, 0.05], [-0.2, 0.1, 0.0]])
+    for g in guesses:
+        res = single_init(a, b, jnp.asarray(g, a.ranges.dtype))
+        assert int(res.result) == RESULTS.degenerate
+        x, y = np.asarray(res.T.translation())
+        # along the corridor: the guess (measured ≤ 0.2 mm), not the 2.5–54 mm slide the noise drives it to
+        assert abs(x - g[0]) < 1e-3, (g, x)
+        assert abs(y - 0.1) < 0.01 and abs(float(res.T.rotation().as_radians()) - 0.05) < math.radians(0.3)
+    # remap_degenerate=False keeps the solve's value (what a match to a wide map wants)
+    cfg = PLICPConfig(remap_degenerate=False)
+    res = jax.jit(lambda s, t: plicp(s, t, init=geometry.se2(-0.2, 0.1, 0.0), config=cfg))(a, b)
+    assert abs(float(res.T.translation()[0]) + 0.2) > 0.01
+
+
 @pytest.mark.parametrize("case", ["empty", "all_invalid", "no_overlap"])
 def test_failure_codes_never_nan(case):
     rng = np.random.default_rng(3)

@@ -550,7 +550,11 @@ def sequential_odometry(
         cfg_map = dataclasses.replace(
             cfg, window=int(math.ceil(cfg.window * ratio)), normal_window=int(math.ceil(cfg.normal_window * ratio))
         )
-        cfg_revisit = dataclasses.replace(cfg_map, max_correspondence_distance=2.0 * cfg.max_correspondence_distance)
+        # a revisit's map spans an earlier visit: its weak features along a corridor are what
+        # removes the drift there (remapping to the drifted prediction kept 3 m of it on Intel)
+        cfg_revisit = dataclasses.replace(
+            cfg_map, max_correspondence_distance=2.0 * cfg.max_correspondence_distance, remap_degenerate=False
+        )
         zero = np.zeros(3, dtype)
         kf_points.append(_world_points(_take(host, 0), poses[0]))
         local_start = 0  # first keyframe of the local map

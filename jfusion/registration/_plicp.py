@@ -53,12 +53,15 @@ over-confident by 2–5× on noisy scans). The range noise σ² is estimated fro
 σ̂² = Σ r_j² / Σ_j ‖g_j‖² · m/(m − 3). **Degeneracy** (a corridor: one direction unobservable) is
 judged on the information matrix with θ scaled by the RMS radius of the inliers (unitless):
 λ_min < ``degeneracy_ratio`` · λ_max is flagged ``degenerate``; the covariance then stays finite
-(``max_variance`` along directions without information), huge along the unobservable one.
+(``max_variance`` along directions without information), huge along the unobservable one, and
+the pose keeps the initial guess's value along it (solution remapping: x ← x + n nᵀ(x₀ − x) in
+the scaled coordinates, n the flagged direction), not wherever normal noise let the solve slide.
 
 Based on: A. Censi, "An ICP variant using a point-to-line metric", ICRA 2008; A. Censi, "An
-accurate closed-form estimate of ICP's covariance", ICRA 2007; Z. Zhang, "Iterative point matching
-for registration of free-form curves", IJCV 13(2), 1994 (adaptive threshold); the projective data
-association of KinectFusion (Newcombe et al., ISMAR 2011).
+accurate closed-form estimate of ICP's covariance", ICRA 2007; J. Zhang, M. Kaess, S. Singh, "On
+degeneracy of optimization-based state estimation problems", ICRA 2016 (remapping); Z. Zhang,
+"Iterative point matching for registration of free-form curves", IJCV 13(2), 1994 (adaptive
+threshold); the projective data association of KinectFusion (Newcombe et al., ISMAR 2011).
 """
 
 from __future__ import annotations
@@ -168,6 +171,10 @@ class PLICPConfig(eqx.Module):
         degeneracy_window: beams on each side of the wide line fits used for that test.
         max_variance: variance given to directions without information (m², rad²; finite, and
             small enough that float32 covariances keep the informative directions).
+        remap_degenerate: on a ``degenerate`` result, keep the guess's value along the flagged
+            direction (solution remapping) rather than the solve's, which there follows normal
+            noise and the few features below the ``degeneracy_ratio`` (False keeps the solve's:
+            for matches against a wide map, whose weak features along a corridor are real).
         prior_sigma: ``(σ_t, σ_θ)`` (m, rad) of a Gaussian prior on T about ``init`` (e.g. the
             odometry's uncertainty), or ``None`` for no prior. The data term is scaled by 1/σ̂², so
             the prior only matters along directions the scans do not constrain (a corridor).
@@ -187,6 +194,7 @@ class PLICPConfig(eqx.Module):
     degeneracy_ratio: float = eqx.field(static=True, kw_only=True, default=0.02)
     degeneracy_window: int = eqx.field(static=True, kw_only=True, default=15)
     max_variance: float = eqx.field(static=True, kw_only=True, default=1e2)
+    remap_degenerate: bool = eqx.field(static=True, kw_only=True, default=True)
     loss: AbstractLoss | None = eqx.field(kw_only=True, default=HuberLoss(delta=1.345))
     solver: optx.AbstractLeastSquaresSolver = eqx.field(
         kw_only=True, default=optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=SmallNormal())
@@ -692,6 +700,13 @@ def plicp(
     lam_s, V_s = jnp.linalg.eigh(Jw.T @ Jw)
     degenerate = lam_s[0] < cfg.degeneracy_ratio * jnp.maximum(lam_s[-1], jnp.finfo(dtype).tiny)
     null = jnp.where(degenerate, V_s[:, 0], 0.0)
+    # solution remapping (Zhang, Kaess & Singh, ICRA 2016): along the flagged direction the scene
+    # holds no information, so the pose keeps the guess's value there (a prediction such as wheel
+    # odometry) instead of wherever noise in the short-window normals let the solve slide
+    if cfg.remap_degenerate:
+        dx0 = (x0 - x).at[2].set(geometry.wrap_angle(x0[2] - x[2]))
+        x = x + (null / S) * jnp.sum(null * S * dx0)
+        x = x.at[2].set(geometry.wrap_angle(x[2]))
     cov, H, _ = _censi_covariance(
         x, scan1, scan2, lines, a, inv_prior, jnp.maximum(a.rms, sig_min), sig_min * sig_min, null / S, cfg.max_variance
     )
