@@ -65,6 +65,19 @@ class _CvNCC:
         return out, ok
 
 
+def _minor_faults(fn) -> int:
+    """Minor page faults of one call of ``fn`` (its result waited for): the first touch of a fresh
+    output that the allocator mapped for it."""
+    import resource
+
+    import jax
+
+    jax.block_until_ready(fn())
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    jax.block_until_ready(fn())
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+
 def _ncc_rows(quick: bool) -> list[Row]:
     import jax
     from jax import lax
@@ -105,6 +118,7 @@ def _ncc_rows(quick: bool) -> list[Row]:
 
         t_cb = time_ms(cv_batch, repeats=br, warmup=1) / batch
         best, how = (t_map, "lax.map") if t_map <= t_vmap else (t_vmap, "vmap")
+        faults = _minor_faults(lambda: by_map(jA, jB) if how == "lax.map" else by_vmap(jA, jB))
         res = np.asarray(by_map(jA, jB) if how == "lax.map" else by_vmap(jA, jB))
         okb = np.stack([ref(A[i], B[i])[1] for i in (0, batch - 1)])
         sel = np.stack([res[0], res[-1]])
@@ -112,7 +126,9 @@ def _ncc_rows(quick: bool) -> list[Row]:
         m = okb & (sel >= -1.0)
         errb = float(np.max(np.abs(sel[m] - cvs[m])))
         rows.append(Row(f"ncc {k}x{k} batch{batch}", f"{batch}x{W}x{H} (per pair)", best, "OpenCV box-filter NCC, loop", t_cb, errb,
-                        notes=f"{how} faster: lax.map {t_map:.3f} ms/pair, vmap {t_vmap:.3f} ms/pair"))
+                        notes=f"{how} faster: lax.map {t_map:.3f} ms/pair, vmap {t_vmap:.3f} ms/pair; "
+                              f"{faults} page faults per call on its fresh {batch * H * W * 4 / 1e6:.0f} MB output "
+                              f"(see README: GLIBC_TUNABLES=glibc.malloc.hugetlb=1)"))
     return rows
 
 
