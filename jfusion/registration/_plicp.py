@@ -163,7 +163,8 @@ class PLICPConfig(eqx.Module):
         max_solver_steps: optimistix steps of each pose solve (the first only evaluates: 3 steps
             are 2 Gauss–Newton updates, plenty since every round starts from the last pose).
         tolerance: stop when the pose comes back within this (m, and rad) of the pose of this
-            round or of one of the 5 before (a cycle).
+            round or of one of the 5 before (a cycle). 0.1 mm / 0.006° is far below the noise
+            floor of a match (1–3 mm on 1 cm scanners) and saves ~2 of ~9.5 rounds against 10⁻⁵.
         min_correspondences: fewer inliers than this → ``RESULTS.no_overlap`` (≥ 3); fewer valid
             points in either scan → ``RESULTS.empty_input``.
         degeneracy_ratio: λ_min/λ_max of the scaled structure information below which the
@@ -188,7 +189,7 @@ class PLICPConfig(eqx.Module):
     normal_window: int = eqx.field(static=True, kw_only=True, default=5)
     max_iterations: int = eqx.field(static=True, kw_only=True, default=30)
     max_solver_steps: int = eqx.field(static=True, kw_only=True, default=3)
-    tolerance: float = eqx.field(static=True, kw_only=True, default=1e-5)
+    tolerance: float = eqx.field(static=True, kw_only=True, default=1e-4)
     prior_sigma: tuple[float, float] | None = eqx.field(static=True, kw_only=True, default=None)
     min_correspondences: int = eqx.field(static=True, kw_only=True, default=10)
     degeneracy_ratio: float = eqx.field(static=True, kw_only=True, default=0.02)
