@@ -122,6 +122,30 @@ def test_covariance_consistency(synthetic):
     assert 1.5 < np.mean(nees[nees < np.percentile(nees, 95)]) < 7.0
 
 
+def test_range_noise_shape_makes_the_urg_covariance_consistent_in_rotation(synthetic):
+    """σ(r) = max(1 cm, 1 % r) in the covariance (poses unchanged): the URG-04LX's far, noisier
+    readings carry the heading, so a common σ made the rotation variance ~3× too small."""
+    profile, s1, s2, guess, res, err = synthetic
+    if profile is not URG_04LX:
+        pytest.skip("the heteroscedastic profile")
+    cfg = PLICPConfig(range_noise=(0.01, 0.01))
+    shaped = jax.jit(jax.vmap(lambda a, b, x: plicp(a, b, init=_xy(x), config=cfg)))(s1, s2, guess)
+    np.testing.assert_array_equal(np.asarray(shaped.T.parameters()), np.asarray(res.T.parameters()))
+    good = np.asarray(res.result) == RESULTS.success
+
+    def stats(r):
+        cov = np.asarray(r.covariance)[good]
+        e = err[good]
+        ratio = np.median(e**2 / np.diagonal(cov, axis1=1, axis2=2), axis=0)  # χ²(1) median: 0.455
+        return ratio, np.median(np.einsum("ni,nij,nj->n", e, np.linalg.inv(cov), e))
+
+    (r_plain, nees_plain), (r_shaped, nees_shaped) = stats(res), stats(shaped)
+    # measured on these 40 pairs: heading 1.42 -> 0.99 (0.73 pooled over seeds 0-2), NEES median
+    # 4.0 -> 3.6; a ~1.4x over-confidence in every direction remains (SICK's too: see the test above)
+    assert r_plain[2] > 1.0 and r_shaped[2] < 0.8 * r_plain[2], (r_plain, r_shaped)
+    assert nees_shaped < nees_plain and 1.45 < nees_shaped < 4.0, (nees_plain, nees_shaped)
+
+
 def test_fitness_rmse_finite(synthetic):
     _, _, _, _, res, _ = synthetic
     assert np.all(np.asarray(res.fitness) > 0.5)

@@ -176,6 +176,11 @@ class PLICPConfig(eqx.Module):
             direction (solution remapping) rather than the solve's, which there follows normal
             noise and the few features below the ``degeneracy_ratio`` (False keeps the solve's:
             for matches against a wide map, whose weak features along a corridor are real).
+        range_noise: ``(σ_abs, σ_rel)``: the shape of the range noise, σ(r) = max(σ_abs, σ_rel r)
+            (e.g. a URG-04LX: 1 cm, 1 % of range), for the covariance only (the estimate and its
+            weights do not change): each reading's variance enters Censi's sandwich in proportion
+            to σ(r)², the common scale still estimated from the residuals. ``None``: the same
+            noise for every reading (a SICK LMS).
         prior_sigma: ``(σ_t, σ_θ)`` (m, rad) of a Gaussian prior on T about ``init`` (e.g. the
             odometry's uncertainty), or ``None`` for no prior. The data term is scaled by 1/σ̂², so
             the prior only matters along directions the scans do not constrain (a corridor).
@@ -191,6 +196,7 @@ class PLICPConfig(eqx.Module):
     max_solver_steps: int = eqx.field(static=True, kw_only=True, default=3)
     tolerance: float = eqx.field(static=True, kw_only=True, default=1e-4)
     prior_sigma: tuple[float, float] | None = eqx.field(static=True, kw_only=True, default=None)
+    range_noise: tuple[float, float] | None = eqx.field(static=True, kw_only=True, default=None)
     min_correspondences: int = eqx.field(static=True, kw_only=True, default=10)
     degeneracy_ratio: float = eqx.field(static=True, kw_only=True, default=0.02)
     degeneracy_window: int = eqx.field(static=True, kw_only=True, default=15)
@@ -222,6 +228,10 @@ class PLICPConfig(eqx.Module):
             raise InputError(f"prior_sigma: expected (sigma_t > 0, sigma_theta > 0), got {self.prior_sigma!r}")
         if not (self.tolerance > 0 and self.degeneracy_ratio >= 0):
             raise InputError("tolerance/degeneracy_ratio: must be > 0 and >= 0")
+        if self.range_noise is not None and not (
+            len(self.range_noise) == 2 and self.range_noise[0] > 0 and self.range_noise[1] >= 0
+        ):
+            raise InputError(f"range_noise: expected (sigma_abs > 0, sigma_rel >= 0), got {self.range_noise!r}")
 
 
 class ReferenceLines(eqx.Module):
@@ -502,12 +512,15 @@ def _moment_factor(p2, a: _Association, w):
 
 
 def _censi_covariance(
-    x, scan1: LaserScan, scan2: LaserScan, lines: ReferenceLines, a: _Association, inv_prior, scale, floor_z2, null, max_variance
+    x, scan1: LaserScan, scan2: LaserScan, lines: ReferenceLines, a: _Association, inv_prior, scale, floor_z2, null,
+    max_variance, range_noise=None,
 ):
     """Censi's closed-form covariance (GN form) and the information matrix H at pose x.
 
-    Without a prior Σ = σ_z² H⁻¹ (Σ_k B_k B_kᵀ) H⁻¹; with a prior of information Λ (data scaled by
-    1/s², s the inlier RMS), A = H/s² + Λ and Σ = A⁻¹ (σ_z² Σ_k B_k B_kᵀ / s⁴ + Λ) A⁻¹.
+    Without a prior Σ = σ_z² H⁻¹ (Σ_k v_k B_k B_kᵀ) H⁻¹; with a prior of information Λ (data scaled
+    by 1/s², s the inlier RMS), A = H/s² + Λ and Σ = A⁻¹ (σ_z² Σ_k v_k B_k B_kᵀ / s⁴ + Λ) A⁻¹. The
+    relative variances v_k = (σ(r_k)/σ_abs)² of ``range_noise`` (1 without it) shape the noise of
+    reading k; σ_z² = Σ r_j² / Σ_jk v_k g_jk² · m/(m − 3) is its scale at σ_abs.
     """
     dtype = x.dtype
     c, s = jnp.cos(x[2]), jnp.sin(x[2])
@@ -517,10 +530,20 @@ def _censi_covariance(
     h = lines.weights.shape[1] // 2
     full = _full_circle(n1, scan1.angle_increment)
     dphi, dcn = _line_jacobians(scan1, lines, full)
-    # per reference beam [c, extent, Σ_k ∂φ², Σ_k ∂φ n·∂c, Σ_k (n·∂c)²], gathered once per point
+    if range_noise is None:
+        v1 = v2 = None
+        vw = 1.0
+    else:
+        def rel_var(z):
+            return jnp.maximum(1.0, (range_noise[1] / range_noise[0]) * z) ** 2
+
+        v1 = rel_var(jnp.where(scan1.valid, scan1.ranges, 0.0).astype(dtype))
+        v2 = rel_var(z2)
+        vw = _windows(v1[:, None], full, h)[..., 0]  # (n1, 2h + 1): v of each line's beams
+    # per reference beam [c, extent, Σ_k v ∂φ², Σ_k v ∂φ n·∂c, Σ_k v (n·∂c)²], gathered once per point
     per_line = jnp.stack(
         [lines.centres[:, 0], lines.centres[:, 1], lines.extent,
-         jnp.sum(dphi * dphi, -1), jnp.sum(dphi * dcn, -1), jnp.sum(dcn * dcn, -1)], axis=-1,
+         jnp.sum(vw * dphi * dphi, -1), jnp.sum(vw * dphi * dcn, -1), jnp.sum(vw * dcn * dcn, -1)], axis=-1,
     )  # fmt: skip
     row = per_line[a.j]
     p2 = z2[:, None] * u2
@@ -547,15 +570,20 @@ def _censi_covariance(
         contrib = Pj * dphi[:, k : k + 1] - Qj * dcn[:, k : k + 1]  # to beam j + (k − h)
         B1 = B1 + _shift_rows(contrib, full, k - h)
     B2 = J * g2[:, None]
-    mid = B1.T @ B1 + B2.T @ B2
-    gnorm = jnp.sum(g1sq) + jnp.sum(g2 * g2)
+    if range_noise is None:
+        mid = B1.T @ B1 + B2.T @ B2
+        gnorm = jnp.sum(g1sq) + jnp.sum(g2 * g2)
+    else:
+        mid = (B1 * v1[:, None]).T @ B1 + (B2 * v2[:, None]).T @ B2
+        gnorm = jnp.sum(g1sq) + jnp.sum(v2 * g2 * g2)
     sigma2 = jnp.sum(rw * rw) / jnp.maximum(gnorm, 1e-12) * m / jnp.maximum(m - 3.0, 1.0)
     # Noise in the reference normals adds spurious information E[δφ²] j_t j_tᵀ along each line's
     # tangent (j_t = ∂J/∂φ); remove its expectation so that a direction the scene does not
     # constrain (a corridor's axis) keeps no information: H_c = H − Σ σ_φ² j_t j_tᵀ, PSD-clipped.
     sig_z2 = jnp.maximum(sigma2, floor_z2)
     jt = jnp.concatenate([tng, _dot(tng, dq)[:, None]], axis=-1) * w[:, None]
-    var_phi = sig_z2 / jnp.maximum(row[:, 2], 1e-12)
+    # σ_φ² of each line: σ_z²/extent (its TLS fit), or σ_z² Σ_k v_k ∂φ_k² with unequal noise
+    var_phi = sig_z2 / jnp.maximum(row[:, 2], 1e-12) if range_noise is None else sig_z2 * row[:, 3]
     Hc = H - (jt * var_phi[:, None]).T @ jt
     lam_c, V_c = jnp.linalg.eigh(Hc)
     Hc = (V_c * jnp.maximum(lam_c, 0.0)[None, :]) @ V_c.T
@@ -709,7 +737,8 @@ def plicp(
         x = x + (null / S) * jnp.sum(null * S * dx0)
         x = x.at[2].set(geometry.wrap_angle(x[2]))
     cov, H, _ = _censi_covariance(
-        x, scan1, scan2, lines, a, inv_prior, jnp.maximum(a.rms, sig_min), sig_min * sig_min, null / S, cfg.max_variance
+        x, scan1, scan2, lines, a, inv_prior, jnp.maximum(a.rms, sig_min), sig_min * sig_min, null / S, cfg.max_variance,
+        cfg.range_noise,
     )
     eye = jnp.eye(3, dtype=dtype)
     cov = jnp.where(fail, jnp.where(eye > 0, jnp.inf, 0.0), cov)
