@@ -345,6 +345,50 @@ def test_small_normal_solver_is_least_squares():
     np.testing.assert_allclose(x[:2], np.linalg.lstsq(A0[:, :2], b, rcond=None)[0], atol=1e-12)
 
 
+@pytest.mark.parametrize("range_noise", [None, (0.01, 0.01)], ids=["common", "shaped"])
+def test_censi_covariance_equals_the_sandwich_with_autodiff_range_derivatives(range_noise):
+    """The closed-form assembly (line Jacobians spread over their beams, per-beam variances) equals
+    σ² H⁻¹ (Jₓᵀ J_z V J_zᵀ Jₓ) H⁻¹ with J_z = jax.jacfwd of the residuals through the line fits."""
+    from jfusion.registration import _plicp as P
+
+    cfg = PLICPConfig(range_noise=range_noise)
+    s1, s2, _, guess = pairs(URG_04LX, 1, 5)
+    a, b = jax.tree.map(lambda v: v[0], (s1, s2))
+    x = geometry.se2_xytheta(single_init(a, b, guess[0]).T)
+    n1 = a.ranges.shape[0]
+    full = P._full_circle(n1, a.angle_increment)
+    lines = reference_lines(a, normal_window=cfg.normal_window)
+    lines3 = jnp.concatenate([lines.normals, P._dot(lines.normals, lines.centres)[:, None]], axis=-1)
+    pr = P._project(x, b.points(), n1, full, a.angle_min, a.angle_increment, cfg.window)
+    asc = P._associate_at(pr, 0.05, b.valid, P._point_table(lines, full, cfg.window), lines3, n1, full, cfg)
+    cov, Hc, J = P._censi_covariance(x, a, b, lines, asc, None, asc.rms, 1e-12, jnp.zeros(3), 1e2, range_noise)
+    inl = np.asarray(asc.inl)
+    jj, u2 = np.asarray(asc.j)[inl], np.stack([np.cos(b.angles()), np.sin(b.angles())], -1)[inl]
+
+    def residuals(z1, z2):
+        L = reference_lines(type(a)(ranges=z1, valid=a.valid, angle_min=a.angle_min, angle_increment=a.angle_increment,
+                                    timestamp=a.timestamp), normal_window=cfg.normal_window)
+        p = z2[:, None] * u2
+        c, s = jnp.cos(x[2]), jnp.sin(x[2])
+        q = jnp.stack([c * p[:, 0] - s * p[:, 1] + x[0], s * p[:, 0] + c * p[:, 1] + x[1]], -1)
+        return jnp.sum(L.normals[jj] * (q - L.centres[jj]), -1)
+
+    z1, z2 = jnp.where(a.valid, a.ranges, 0.0), b.ranges[inl]
+    Jz = np.concatenate([np.asarray(m) for m in jax.jacfwd(residuals, argnums=(0, 1))(z1, z2)], axis=1)
+    zs = np.concatenate([z1, z2])
+    v = np.ones(zs.size) if range_noise is None else np.maximum(1.0, zs * range_noise[1] / range_noise[0]) ** 2
+    r, Jx = np.asarray(residuals(z1, z2)), np.asarray(J)[inl]
+    sigma2 = np.sum(r * r) / np.sum(Jz**2 * v) * r.size / (r.size - 3)
+    H, B = Jx.T @ Jx, Jx.T @ Jz
+    Hi = np.linalg.inv(H)
+    want = sigma2 * Hi @ (B * v) @ B.T @ Hi
+    # the closed form subtracts the normals' noise from H (Hc): compare at the same H
+    Hc = np.asarray(Hc)
+    got = Hi @ (Hc @ np.asarray(cov) @ Hc) @ Hi
+    assert inl.sum() > 100
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-14)
+
+
 def test_closed_form_line_jacobians_match_autodiff():
     """∂φ/∂z and n·∂c/∂z of every reference line (covariance input) equal jax.jacfwd of the fit."""
     from jfusion.registration._plicp import _full_circle, _line_jacobians

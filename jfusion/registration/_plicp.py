@@ -50,7 +50,8 @@ line fit, in closed form: :func:`_line_jacobians`),
 
 which accounts for reference noise shared by neighbouring residuals (the plain σ² H⁻¹ is
 over-confident by 2–5× on noisy scans). The range noise σ² is estimated from the inlier residuals,
-σ̂² = Σ r_j² / Σ_j ‖g_j‖² · m/(m − 3). **Degeneracy** (a corridor: one direction unobservable) is
+σ̂² = Σ r_j² / Σ_j ‖g_j‖² · m/(m − 3); with ``range_noise`` each reading k weighs in with its
+relative variance v_k = (σ(r_k)/σ_abs)² (Σ_k v_k B_k B_kᵀ, Σ_jk v_k g_jk²). **Degeneracy** (a corridor: one direction unobservable) is
 judged on the information matrix with θ scaled by the RMS radius of the inliers (unitless):
 λ_min < ``degeneracy_ratio`` · λ_max is flagged ``degenerate``; the covariance then stays finite
 (``max_variance`` along directions without information), huge along the unobservable one, and
