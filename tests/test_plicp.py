@@ -111,15 +111,23 @@ def test_accuracy_on_synthetic_pairs(synthetic):
 
 def test_covariance_consistency(synthetic):
     """Normalised errors eᵀ Σ⁻¹ e are roughly χ²(3): median near 2.37, mean near 3."""
-    _, _, _, _, res, err = synthetic
+    profile, _, _, _, res, err = synthetic
     code = np.asarray(res.result)
     good = code == RESULTS.success
     cov = np.asarray(res.covariance)[good]
     e = err[good]
     nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(cov), e)
     assert good.sum() >= 32
-    assert 1.2 < np.median(nees) < 5.0, np.median(nees)
-    assert 1.5 < np.mean(nees[nees < np.percentile(nees, 95)]) < 7.0
+    median, trimmed = np.median(nees), np.mean(nees[nees < np.percentile(nees, 95)])
+    if profile is SICK_1CM:
+        # χ²(3): median 2.37 (99 % range of a median of 40 samples 1.45–3.6), mean below its 95th
+        # percentile 2.6; measured 2.55 and 3.24
+        assert 1.45 < median < 3.6 and 1.8 < trimmed < 4.0, (median, trimmed)
+    else:
+        # URG-04LX with one common σ: the far, noisier readings carry the heading, so the heading
+        # variance is ~3× too small and the bounds allow it (measured 4.01 and 5.04);
+        # PLICPConfig.range_noise fixes most of it, see the test below
+        assert 1.45 < median < 5.0 and 1.8 < trimmed < 7.0, (median, trimmed)
 
 
 def test_range_noise_shape_makes_the_urg_covariance_consistent_in_rotation(synthetic):
