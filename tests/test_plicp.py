@@ -2,6 +2,7 @@
 geometries), covariance consistency (NEES), degenerate input (corridor, empty, all-invalid, no
 overlap), jit == eager, vmap == loop, gradient safety, and a scipy cKDTree point-to-line ICP reference."""
 
+import dataclasses
 import math
 
 import jax
@@ -26,6 +27,11 @@ def _free(p, margin=0.3):
 
 CORRIDOR = np.array([[[-60.0, -1.0], [60.0, -1.0]], [[-60.0, 1.0], [60.0, 1.0]]])
 ROOM = _room()
+
+
+def _with_ranges(scan, ranges):
+    """The scan with other ranges (same beams and validity): for derivatives with respect to them."""
+    return dataclasses.replace(scan, ranges=ranges)
 
 
 def make_scan(profile: SensorProfile, segs, pose, rng, *, noise=1.0, invalid=None):
@@ -374,11 +380,8 @@ def test_censi_covariance_equals_the_sandwich_with_autodiff_range_derivatives(ra
     jj, u2 = np.asarray(asc.j)[inl], np.stack([np.cos(b.angles()), np.sin(b.angles())], -1)[inl]
 
     def residuals(z1, z2):
-        L = reference_lines(type(a)(ranges=z1, valid=a.valid, angle_min=a.angle_min, angle_increment=a.angle_increment,
-                                    timestamp=a.timestamp), normal_window=cfg.normal_window)
-        p = z2[:, None] * u2
-        c, s = jnp.cos(x[2]), jnp.sin(x[2])
-        q = jnp.stack([c * p[:, 0] - s * p[:, 1] + x[0], s * p[:, 0] + c * p[:, 1] + x[1]], -1)
+        L = reference_lines(_with_ranges(a, z1), normal_window=cfg.normal_window)
+        q = P._project(x, z2[:, None] * u2, n1, full, a.angle_min, a.angle_increment, cfg.window).q
         return jnp.sum(L.normals[jj] * (q - L.centres[jj]), -1)
 
     z1, z2 = jnp.where(a.valid, a.ranges, 0.0), b.ranges[inl]
@@ -408,9 +411,7 @@ def test_closed_form_line_jacobians_match_autodiff():
     dphi, dcn = _line_jacobians(a, lines, _full_circle(a.ranges.shape[0], a.angle_increment))
 
     def fit(ranges):
-        s = type(a)(ranges=ranges, valid=a.valid, angle_min=a.angle_min, angle_increment=a.angle_increment,
-                    timestamp=a.timestamp)
-        L = reference_lines(s, normal_window=h)
+        L = reference_lines(_with_ranges(a, ranges), normal_window=h)
         return L.normals, L.centres
 
     Jn, Jc = jax.jacfwd(fit)(a.ranges)  # (n, 2, n)
