@@ -400,18 +400,93 @@ def test_censi_covariance_equals_the_sandwich_with_autodiff_range_derivatives(ra
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-14)
 
 
-def test_closed_form_line_jacobians_match_autodiff():
-    """∂φ/∂z and n·∂c/∂z of every reference line (covariance input) equal jax.jacfwd of the fit."""
+def _wall_normal_error_deg(lines, segs, pose):
+    """Per beam: angle between the fitted normal and the normal of the wall its point lies on."""
+    pts = np.asarray(lines.points)
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    world = pts @ np.array([[c, s], [-s, c]]) + np.array(pose[:2])
+    A, B = segs[:, 0], segs[:, 1]
+    e = B - A
+    t = np.clip(np.einsum("nsk,sk->ns", world[:, None] - A[None], e) / np.einsum("sk,sk->s", e, e), 0, 1)
+    dist = np.linalg.norm(world[:, None] - (A[None] + t[..., None] * e[None]), axis=-1)
+    wall = np.argmin(dist, axis=1)
+    tw = e[wall] / np.linalg.norm(e[wall], axis=1, keepdims=True)
+    nw = np.stack([-tw[:, 1], tw[:, 0]], -1) @ np.array([[c, -s], [s, c]])  # into the laser frame
+    cosang = np.abs(np.sum(nw * np.asarray(lines.normals), axis=1))
+    return np.degrees(np.arccos(np.clip(cosang, 0, 1)))
+
+
+def test_split_corners_removes_the_pose_bias_of_blended_corner_lines():
+    """One geometry, many noise draws: with full windows the points near corners matched to blended
+    lines pass the adaptive threshold and bias the pose by about one standard deviation; split
+    corners remove most of the bias (the mean error over the draws) and do not widen the spread."""
+    p1, p2 = np.array([-0.406, -0.68, 0.903]), np.array([-0.479, -0.83, 1.128])
+    rng = np.random.default_rng(11)
+    R = 48
+    s1 = stack([make_scan(SICK_1CM, ROOM, p1, rng) for _ in range(R)])
+    s2 = stack([make_scan(SICK_1CM, ROOM, p2, rng) for _ in range(R)])
+    T12 = rel(p1, p2)
+    guess = jnp.asarray(np.asarray(geometry.se2_xytheta(T12))[None] + rng.normal(0.0, ODOM_NOISE, (R, 3)))
+    out = {}
+    for split in (False, True):
+        cfg = PLICPConfig(split_corners=split)
+        res = jax.jit(jax.vmap(lambda a, b, x: plicp(a, b, init=_xy(x), config=cfg)))(s1, s2, guess)
+        err = np.asarray(jax.vmap(lambda t: (T12.inverse() @ t).log())(res.T))
+        out[split] = (np.abs(err.mean(0)) / err.std(0), err.std(0))
+    (bias_full, sd_full), (bias_split, sd_split) = out[False], out[True]
+    # measured (bias / std per x, y, θ): full windows 0.67, 1.1, 0.87; split 0.09, 0.02, 0.12
+    # measured (|mean| / std of x, y, θ over the draws): full windows 1.01, 0.94, 0.63; split 0.21,
+    # 0.04, 0.45, with 0.68, 0.83, 0.48 of the full windows' spread (the blended lines add spread too)
+    assert np.linalg.norm(bias_full) > 1.0, bias_full
+    assert np.linalg.norm(bias_split) < 0.5 * np.linalg.norm(bias_full), (bias_full, bias_split)
+    assert np.all(sd_split < 1.1 * sd_full), sd_split / sd_full
+
+
+def test_split_corners_fits_each_wall_near_a_corner_and_keeps_straight_walls_whole():
+    """A corner seen at grazing incidence (the gate then spans both walls): the full windows blend
+    the walls (normals off by degrees), the split fits keep every line on its own wall; on the
+    straight parts of the noisy walls the full window is kept (the F test at 1 %)."""
+    pose = (2.5, -2.2, -0.35)  # near the wall y = −3, looking along it into the corner (5, −3)
+    profile = SensorProfile(**{**SICK_1CM.__dict__, "noise_abs": 0.0})
+    rng = np.random.default_rng(3)
+    clean = make_scan(profile, ROOM, pose, rng, invalid=0.0)
+    whole = reference_lines(clean, normal_window=5)
+    split = reference_lines(clean, normal_window=5, split_corners=True)
+    ok = np.asarray(whole.ok) & np.asarray(split.ok)
+    err_whole = _wall_normal_error_deg(whole, ROOM, pose)[ok]
+    err_split = _wall_normal_error_deg(split, ROOM, pose)[ok]
+    # measured: 17 full-window lines beyond 1° (up to 77°) around the room's corners, none split
+    # (all within 0.014°)
+    assert np.sum(err_whole > 1.0) >= 10, np.sort(err_whole)[-8:]
+    assert np.sum(err_split > 1.0) <= 1, np.sort(err_split)[-8:]
+    # noisy scans: where the full window lies on one wall (77 of 181 beams) few windows are split
+    # (measured 2.9 % over 10 scans: the test's nominal 1 %, a little more for TLS at grazing incidence)
+    straight = _wall_normal_error_deg(whole, ROOM, pose) < 1e-3
+    splits = []
+    for _ in range(10):
+        noisy = make_scan(SICK_1CM, ROOM, pose, rng, invalid=0.0)
+        a, b = reference_lines(noisy, normal_window=5), reference_lines(noisy, normal_window=5, split_corners=True)
+        changed = np.asarray(b.weights).sum(-1) < np.asarray(a.weights).sum(-1)
+        splits.append(changed[straight & np.asarray(a.ok)].mean())
+    assert np.mean(splits) < 0.06, splits
+
+
+@pytest.mark.parametrize("split", [False, True], ids=["full", "split_corners"])
+def test_closed_form_line_jacobians_match_autodiff(split):
+    """∂φ/∂z and n·∂c/∂z of every reference line (covariance input) equal jax.jacfwd of the fit
+    (with ``split_corners`` through the half-window lines it chose)."""
     from jfusion.registration._plicp import _full_circle, _line_jacobians
 
     rng = np.random.default_rng(8)
     a = make_scan(SICK_1CM, ROOM, (0.3, -0.2, 0.4), rng)
     h = 5
-    lines = reference_lines(a, normal_window=h)
+    lines = reference_lines(a, normal_window=h, split_corners=split)
+    if split:
+        assert np.sum(np.asarray(lines.weights).sum(-1) < np.asarray(reference_lines(a, normal_window=h).weights).sum(-1)) > 0
     dphi, dcn = _line_jacobians(a, lines, _full_circle(a.ranges.shape[0], a.angle_increment))
 
     def fit(ranges):
-        L = reference_lines(_with_ranges(a, ranges), normal_window=h)
+        L = reference_lines(_with_ranges(a, ranges), normal_window=h, split_corners=split)
         return L.normals, L.centres
 
     Jn, Jc = jax.jacfwd(fit)(a.ranges)  # (n, 2, n)

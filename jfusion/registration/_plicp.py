@@ -160,6 +160,8 @@ class PLICPConfig(eqx.Module):
         min_threshold: lower bound of the adaptive residual threshold τ (m).
         window: beams searched on each side of the projected bearing (W).
         normal_window: beams on each side used to fit each reference line (≥ 1).
+        split_corners: fit a reference line on half its window where the full window spans a
+            corner (see :func:`reference_lines`; removes a bias of up to 1 σ near corners).
         max_iterations: re-association rounds (outer loop).
         max_solver_steps: optimistix steps of each pose solve (the first only evaluates: 3 steps
             are 2 Gauss–Newton updates, plenty since every round starts from the last pose).
@@ -193,6 +195,7 @@ class PLICPConfig(eqx.Module):
     min_threshold: float = eqx.field(static=True, kw_only=True, default=0.005)
     window: int = eqx.field(static=True, kw_only=True, default=4)
     normal_window: int = eqx.field(static=True, kw_only=True, default=5)
+    split_corners: bool = eqx.field(static=True, kw_only=True, default=False)
     max_iterations: int = eqx.field(static=True, kw_only=True, default=30)
     max_solver_steps: int = eqx.field(static=True, kw_only=True, default=3)
     tolerance: float = eqx.field(static=True, kw_only=True, default=1e-4)
@@ -358,13 +361,39 @@ def _wide_normals(scan: LaserScan, full, h: int) -> Float[Array, "n 2"]:
     return jnp.where(ok[:, None], jnp.stack([-jnp.sin(phi), jnp.cos(phi)], axis=-1), 0.0)
 
 
-def reference_lines(scan: LaserScan, *, normal_window: int = 3) -> ReferenceLines:
+def _tls(s0, sx, sy, sxx, syy, sxy):
+    """TLS line of weighted moments about p: (centroid offset, φ, RSS, major scatter, spread > 0)."""
+    cnt = jnp.maximum(s0, 1.0)
+    mx, my = sx / cnt, sy / cnt
+    sxx, syy, sxy = sxx - cnt * mx * mx, syy - cnt * my * my, sxy - cnt * mx * my
+    a, b = 2.0 * sxy, sxx - syy
+    spread = a * a + b * b > 0
+    phi = 0.5 * jnp.arctan2(jnp.where(spread, a, 0.0), jnp.where(spread, b, 1.0))
+    root = 0.5 * jnp.sqrt(jnp.where(spread, a * a + b * b, 0.0))
+    return jnp.stack([mx, my], axis=-1), phi, 0.5 * (sxx + syy) - root, 0.5 * (sxx + syy) + root, spread
+
+
+# split a window's fit when F = ((RSS − RSS_h)/(W − W_h)) / (RSS_h/(W_h − 2)) exceeds the 99th
+# percentile of F(h, h − 1) (scipy.stats.f.ppf(0.99, h, h − 1)) for h = 3 … 15 beams each side;
+# h ≤ 2 (halves of ≤ 3 beams) never splits, h > 15 uses the value of 15
+_CORNER_F = (math.inf, math.inf, math.inf, 99.17, 28.71, 15.52, 10.67, 8.26, 6.84, 5.91, 5.26, 4.77, 4.40, 4.10, 3.86, 3.66)
+
+
+def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: bool = False) -> ReferenceLines:
     """The local line of every beam of a reference scan: a TLS fit over neighbours on its surface.
 
     For beam i, neighbour i + k (|k| ≤ ``normal_window``) takes part when it is valid and within
     the gate 0.05 m + 4 · r_i · |Δθ| · |k| of p_i (the beam spacing at range r_i, allowing incidence
     up to ~75°). The line passes through their centroid c_i with normal n_i, the minor axis of their
     scatter: n = (−sin φ, cos φ), φ = ½ atan2(2 S_xy, S_xx − S_yy).
+
+    **Corners.** Near a corner the gate also admits beams of the other wall (at grazing incidence
+    the window spans a metre), and the blended line is wrong by centimetres: a noisy point matched to
+    it passes the adaptive threshold, and the pose is biased by up to a standard deviation. With
+    ``split_corners`` each window is also fitted on its halves i − h … i and i … i + h; when the
+    full fit is significantly worse than the better half (an F test of the residual sums of
+    squares at 1 %: F(h, h − 1), 15.5 at h = 5), the half's line is used: an edge-preserving
+    choice (Kuwahara-style) that on straight walls keeps the full window.
 
     The moments are accumulated about p_i over the (n, 2h + 1) window of static shifts of the scan
     (one padded copy, contiguous slices: no gather), S = Σ w d dᵀ − (Σ w d)(Σ w d)ᵀ / Σ w with
@@ -374,6 +403,7 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3) -> ReferenceLine
     Args:
         scan: the reference scan (a single scan).
         normal_window: neighbours on each side (h ≥ 1).
+        split_corners: use a half window's line where the full window spans a corner.
 
     Returns:
         :class:`ReferenceLines`.
@@ -391,19 +421,35 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3) -> ReferenceLine
     valid = scan.valid
     w = ((win[..., 3] > 0.5) & valid[:, None] & (dx * dx + dy * dy <= gate * gate)).astype(r.dtype)
     # reductions over the window: their results are materialised (never refitted inside a gather)
-    s0, sx, sy = jnp.sum(w, axis=1), jnp.sum(w * dx, axis=1), jnp.sum(w * dy, axis=1)
-    sxx, syy, sxy = jnp.sum(w * dx * dx, axis=1), jnp.sum(w * dy * dy, axis=1), jnp.sum(w * dx * dy, axis=1)
-    cnt = jnp.maximum(s0, 1.0)
-    mx, my = sx / cnt, sy / cnt
-    sxx, syy, sxy = sxx - cnt * mx * mx, syy - cnt * my * my, sxy - cnt * mx * my
-    a, b = 2.0 * sxy, sxx - syy
-    spread = a * a + b * b > 0
-    phi = 0.5 * jnp.arctan2(jnp.where(spread, a, 0.0), jnp.where(spread, b, 1.0))
-    major = 0.5 * (sxx + syy) + 0.5 * jnp.sqrt(jnp.where(spread, a * a + b * b, 0.0))
+    terms = jnp.stack([w, w * dx, w * dy, w * dx * dx, w * dy * dy, w * dx * dy])  # (6, n, 2h + 1)
+    mom = jnp.sum(terms, axis=-1)
+    off, phi, rss, major, spread = _tls(*mom)
+    if split_corners:
+        left = jnp.sum(terms[..., : h + 1], axis=-1)
+        right = mom - left + terms[..., h]
+        off_l, phi_l, rss_l, major_l, spread_l = _tls(*left)
+        off_r, phi_r, rss_r, major_r, spread_r = _tls(*right)
+        big = jnp.finfo(r.dtype).max
+
+        def mean_square(rss_h, n_h, spread_h):
+            return jnp.where((n_h >= 3) & spread_h, rss_h / jnp.maximum(n_h - 2.0, 1.0), big)
+
+        ms_l, ms_r = mean_square(rss_l, left[0], spread_l), mean_square(rss_r, right[0], spread_r)
+        use_l = ms_l <= ms_r
+        ms_h, n_h = jnp.minimum(ms_l, ms_r), jnp.where(use_l, left[0], right[0])
+        rss_h = jnp.where(use_l, rss_l, rss_r)
+        F = jnp.maximum(rss - rss_h, 0.0) / jnp.maximum(mom[0] - n_h, 1.0)
+        split = (ms_h < big) & (mom[0] > n_h) & (F > _CORNER_F[min(h, 15)] * ms_h)
+        k = jnp.arange(2 * h + 1)
+        keep = jnp.where(use_l[:, None], k[None, :] <= h, k[None, :] >= h)
+        w = jnp.where(split[:, None], w * keep, w)
+        off = jnp.where(split[:, None], jnp.where(use_l[:, None], off_l, off_r), off)
+        phi = jnp.where(split, jnp.where(use_l, phi_l, phi_r), phi)
+        major = jnp.where(split, jnp.where(use_l, major_l, major_r), major)
+        spread = jnp.where(split, jnp.where(use_l, spread_l, spread_r), spread)
     nrm = jnp.stack([-jnp.sin(phi), jnp.cos(phi)], axis=-1)
-    c = p + jnp.stack([mx, my], axis=-1)
-    ok = valid & (s0 >= 2) & spread
-    return ReferenceLines(points=p, centres=c, normals=nrm, ok=ok, weights=w, extent=major)
+    ok = valid & (jnp.sum(w, axis=-1) >= 2) & spread
+    return ReferenceLines(points=p, centres=p + off, normals=nrm, ok=ok, weights=w, extent=major)
 
 
 _CYCLE = 6  # past poses remembered to stop association cycles (see plicp's loop)
@@ -661,7 +707,7 @@ def plicp(
     dtype = jnp.result_type(scan1.ranges.dtype, scan2.ranges.dtype)
     x0 = jnp.zeros(3, dtype) if init is None else geometry.se2_xytheta(init).astype(dtype)
     n1 = scan1.ranges.shape[0]
-    lines = jax.lax.stop_gradient(reference_lines(scan1, normal_window=cfg.normal_window))
+    lines = jax.lax.stop_gradient(reference_lines(scan1, normal_window=cfg.normal_window, split_corners=cfg.split_corners))
     full = _full_circle(n1, scan1.angle_increment)
     points = _point_table(lines, full, cfg.window)
     lines3 = jnp.concatenate([lines.normals, _dot(lines.normals, lines.centres)[:, None]], axis=-1)
