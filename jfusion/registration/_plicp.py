@@ -8,8 +8,9 @@ point-to-line distances
 
 where (c_j, n_j) is the line through the nearest reference point and its neighbours: the total
 least-squares line (centroid c, unit normal n) of the reference points within ``normal_window``
-beams that lie on the same surface (a distance gate) — Censi's segment through the nearest points,
-with the reference's range noise averaged over a few beams.
+beams that lie on the same surface (a distance gate; where the window spans a corner, its better
+half: ``split_corners``) — Censi's segment through the nearest points, with the reference's range
+noise averaged over a few beams.
 
 **Correspondences.** Scans are ordered by bearing, so association is *projective*: the moved
 point's bearing atan2(y, x) in scan 1's frame gives a beam index k, and the nearest valid reference
@@ -195,7 +196,7 @@ class PLICPConfig(eqx.Module):
     min_threshold: float = eqx.field(static=True, kw_only=True, default=0.005)
     window: int = eqx.field(static=True, kw_only=True, default=4)
     normal_window: int = eqx.field(static=True, kw_only=True, default=5)
-    split_corners: bool = eqx.field(static=True, kw_only=True, default=False)
+    split_corners: bool = eqx.field(static=True, kw_only=True, default=True)
     max_iterations: int = eqx.field(static=True, kw_only=True, default=30)
     max_solver_steps: int = eqx.field(static=True, kw_only=True, default=3)
     tolerance: float = eqx.field(static=True, kw_only=True, default=1e-4)
@@ -379,7 +380,7 @@ def _tls(s0, sx, sy, sxx, syy, sxy):
 _CORNER_F = (math.inf, math.inf, math.inf, 99.17, 28.71, 15.52, 10.67, 8.26, 6.84, 5.91, 5.26, 4.77, 4.40, 4.10, 3.86, 3.66)
 
 
-def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: bool = False) -> ReferenceLines:
+def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: bool = True) -> ReferenceLines:
     """The local line of every beam of a reference scan: a TLS fit over neighbours on its surface.
 
     For beam i, neighbour i + k (|k| ≤ ``normal_window``) takes part when it is valid and within

@@ -375,7 +375,7 @@ def find_loop_closures(
     scans: LaserScan,
     poses,
     *,
-    radius: float = 1.5,
+    radius: float = 3.0,
     max_angle: float = 1.0,
     min_separation: int = 3,
     max_candidates: int = 8,
@@ -401,7 +401,9 @@ def find_loop_closures(
     Args:
         scans: (K, B) the scans (e.g. keyframes).
         poses: (K, 3) their estimated poses.
-        radius: search radius (m).
+        radius: search radius (m). 3 m: the drift of the sequential odometry before a loop closes
+            can exceed 1.5 m (Intel log: a 3 m offset at the end left the last revisit unfound
+            with 1.5 m; graph error 0.0173–0.0185 m for 2.5–4 m).
         max_angle: largest heading difference (rad).
         min_separation: smallest index gap of a candidate pair.
         max_candidates: candidates kept per scan (nearest first).
@@ -529,7 +531,7 @@ def pose_graph_slam(
     odometry: SequentialOdometry,
     *,
     rounds: int = 2,
-    radius: float = 1.5,
+    radius: float = 3.0,
     max_angle: float = 1.0,
     min_separation: int = 3,
     max_candidates: int = 8,
