@@ -5,6 +5,7 @@ injection), through the library and the ``jfusion scan3d`` command."""
 import collections
 import dataclasses
 import json
+import math
 
 import numpy as np
 import pytest
@@ -264,6 +265,31 @@ def test_stop_scan_over_tcp(world, tmp_path):
     assert json.loads(paths["report"].read_text())["points"] == rep["points"]
 
 
+def test_sweep_ends_are_dated_from_the_speed_when_polls_around_them_were_rejected():
+    """Polls every 0.1 s of a unit resting at 0, moving at 20°/s from t = 0.23 s and resting at 10°
+    from t = 0.73 s, with the polls around both ends rejected: the departure and arrival are put
+    back, and the interpolated tilt is exact (plain interpolation is off by up to 1.4°)."""
+    from jfusion.pipelines._scanner3d import _with_ends
+
+    v = math.radians(20.0)
+
+    def truth(t):
+        return np.clip((t - 0.23) * v, 0.0, math.radians(10.0))
+
+    ts = np.array([0.0, 0.1, 0.4, 0.5, 0.6, 0.9, 1.0])  # 0.2, 0.3 and 0.7, 0.8 rejected
+    ph = truth(ts)
+    t2, p2 = _with_ends(ts, ph, math.radians(19.0), 1e-6)
+    np.testing.assert_allclose(t2, [0.0, 0.1, 0.23, 0.4, 0.5, 0.6, 0.73, 0.9, 1.0], atol=1e-12)
+    t = np.linspace(0.0, 1.0, 1001)
+    plain = np.degrees(np.max(np.abs(np.interp(t, ts, ph) - truth(t))))
+    fixed = np.degrees(np.max(np.abs(np.interp(t, t2, p2) - truth(t))))
+    assert plain > 1.0 and fixed < 1e-9, (plain, fixed)
+    # nothing to add when the polls bracket both ends, or when the unit never moved
+    tight = np.array([0.0, 0.2, 0.23, 0.4, 0.73, 0.8])
+    assert _with_ends(tight, truth(tight), v, 1e-6)[0].size == tight.size
+    assert _with_ends(ts, np.zeros_like(ts), v, 1e-6)[0].size == ts.size
+
+
 def test_fast_sweep_per_beam_timing_matches_stop_scan(world):
     """Noise-free table scene: a fast-mode continuous sweep over a pty (2° per scan, so the tilt
     turns 1.3° during one scan; the emulators and the host on one virtual clock) gives a cloud as
@@ -285,9 +311,9 @@ def test_fast_sweep_per_beam_timing_matches_stop_scan(world):
             # within it, so at 20°/s a beam's tilt is guaranteed to 0.5°; on a quiet host the
             # round trips are short and the error stays near 0.035°, under load it grows towards
             # the bound (0.28° seen at load 10 on 2 cores). Beams between two accepted polls are
-            # interpolated, so a poll repeated past its round-trip limit or a start ramp between
-            # polls can take single beams beyond it (0.94° max seen once in a clean-clone CI on a
-            # slow host): the bound holds for 99 % of the beams, twice the bound for all
+            # interpolated; the departure and arrival of the unit come from its speed (without
+            # them, rejected polls at the end of the sweep put a scan's worth of beams up to 0.95°
+            # off under load): the bound holds for 99 % of the beams, twice the bound for all
             tilt_err = np.abs(sweep.tilt - truth)
             bound = np.radians(2.0) * 10 * 0.025
             assert np.percentile(tilt_err, 99) < bound and np.max(tilt_err) < 2 * bound, np.sort(tilt_err.ravel())[-5:]

@@ -9,7 +9,8 @@ pty), in one of two strategies:
 * ``"sweep"`` (continuous): stream scans (``MD``) while the tilt moves at a constant speed from the
   first to the last tilt, polling the unit's position after every scan (a poll whose round trip
   exceeds a quarter scan period is repeated: its time is too uncertain); each beam's tilt is
-  interpolated linearly in time between the polled positions, at the scan's (TM-synchronised)
+  interpolated linearly in time between the polled positions (plus the departure and arrival
+  implied by the commanded speed, :func:`_with_ends`), at the scan's (TM-synchronised)
   time plus ``beam_time_step`` × its index — the mirror measures step AMIN + i at
   t₀ + i · period / ARES (66.6 ms from the first to the last beam of a URG-04LX scan, during which a
   sweep at one 0.5° step per scan turns the laser by 0.33°). Scans are read until one starts after
@@ -411,6 +412,35 @@ def _repeats(lrf, n: int) -> tuple[list, int]:
     return scans, lrf.stats.lost - lost0
 
 
+def _with_ends(ts: np.ndarray, ph: np.ndarray, speed: float, still: float) -> tuple[np.ndarray, np.ndarray]:
+    """Polled (time, tilt) samples of a sweep with its departure and arrival added.
+
+    The unit rests at the first tilt until it departs, moves at a constant speed (measured
+    between the first and last moving samples, else the commanded ``speed``, rad/s; its ramps
+    are short against a scan), and rests at the last tilt from its arrival on. When
+    polls around either end were rejected, linear interpolation between the resting sample and
+    the first moving one would spread the motion over the whole gap (up to a scan's worth of
+    tilt wrong); the departure t_b − |φ_b − φ_0|/v and the arrival t_a + |φ_N − φ_a|/v of the
+    neighbouring moving samples a, b are added as samples instead (within their gaps)."""
+    moving = np.flatnonzero((np.abs(ph - ph[0]) > still) & (np.abs(ph - ph[-1]) > still))
+    if moving.size == 0 or speed <= 0:
+        return ts, ph
+    b, a = moving[0], moving[-1]
+    if a > b and ts[a] > ts[b]:  # the speed the unit did move at, where two moving samples show it
+        speed = abs(ph[a] - ph[b]) / (ts[a] - ts[b])
+    t_dep = ts[b] - abs(ph[b] - ph[0]) / speed
+    t_arr = ts[a] + abs(ph[-1] - ph[a]) / speed
+    ts_out, ph_out = list(ts), list(ph)
+    if b > 0 and ts[b - 1] < t_dep < ts[b]:
+        ts_out.insert(b, t_dep)
+        ph_out.insert(b, ph[0])
+    if a + 1 < ts.size and ts[a] < t_arr < ts[a + 1]:
+        k = a + 1 + (len(ts_out) - ts.size)
+        ts_out.insert(k, t_arr)
+        ph_out.insert(k, ph[-1])
+    return np.asarray(ts_out), np.asarray(ph_out)
+
+
 def acquire(
     lrf,
     ptu,
@@ -563,8 +593,8 @@ def acquire(
         requested = (lrf.stats.delivered - delivered0) + lost
         if len(samples) < 2:
             raise DeviceError("tilt sweep: fewer than 2 position polls of the unit had a short round trip")
-        ts = np.array([p[0] for p in samples])
-        ph = np.array([p[1] for p in samples])
+        ts, ph = _with_ends(np.array([p[0] for p in samples]), np.array([p[1] for p in samples]),
+                            math.radians(step / period), 0.5 * res)
         beam_dt = beam_time_step * np.arange(params.amax - params.amin + 1)
         last = -math.inf
         for s in scans:
