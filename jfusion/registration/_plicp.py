@@ -423,11 +423,13 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: b
     w = ((win[..., 3] > 0.5) & valid[:, None] & (dx * dx + dy * dy <= gate * gate)).astype(r.dtype)
     # reductions over the window: their results are materialised (never refitted inside a gather)
     terms = jnp.stack([w, w * dx, w * dy, w * dx * dx, w * dy * dy, w * dx * dy])  # (6, n, 2h + 1)
-    mom = jnp.sum(terms, axis=-1)
+    if split_corners:  # the halves i − h … i and i … i + h, and the whole window from them
+        left, rest = jnp.sum(terms[..., : h + 1], axis=-1), jnp.sum(terms[..., h + 1 :], axis=-1)
+        mom, right = left + rest, rest + terms[..., h]
+    else:
+        mom = jnp.sum(terms, axis=-1)
     off, phi, rss, major, spread = _tls(*mom)
     if split_corners:
-        left = jnp.sum(terms[..., : h + 1], axis=-1)
-        right = mom - left + terms[..., h]
         off_l, phi_l, rss_l, major_l, spread_l = _tls(*left)
         off_r, phi_r, rss_r, major_r, spread_r = _tls(*right)
         big = jnp.finfo(r.dtype).max
