@@ -217,6 +217,25 @@ def _loop(n=60, loops=1.25, seed=0):
     return jax.tree.map(lambda *a: jnp.stack(a), *scans), path, odo
 
 
+def test_a_large_revisit_correction_waits_for_the_next_scan_to_agree():
+    """A 30 cm wheel-odometry glitch (taken as the pose: the 3 cm gate rejects the scan's
+    correction) is removed on the revisit; the large correction is taken one scan later, once the
+    next scan's revisit finds the same one (a single scan cannot snap the pose alone)."""
+    scans, path, odo = _loop()
+    odo = odo.copy()
+    odo[39] += (0.3, 0.0, 0.0)
+    err, first = {}, {}
+    for confirm in (True, False):
+        sm = sequential_odometry(scans, init=odo, map_radius=1.0, revisit_age=8, confirm_revisits=confirm)
+        P = compose_poses(relative_poses(sm.poses), start=path[0])
+        err[confirm] = np.hypot(*(P[:, :2] - path[:, :2]).T)
+        first[confirm] = int(np.flatnonzero(sm.revisited)[0])
+    # measured: 27-28 cm off from scan 40 on; snapped at 47 alone, at 48 with the confirmation
+    assert np.all(err[True][40:first[False]] > 0.2), err[True][38:50]
+    assert first[True] == first[False] + 1, first
+    assert err[True][first[True]] < 0.01 and err[True][-1] < 0.03, err[True][first[True]:]
+
+
 def test_scan_to_map_removes_the_drift_on_a_revisit():
     """Scan to map (local map + the map of the first lap) against scan to keyframe on a loop: the
     second lap is matched to the first lap's keyframes, so the end pose drifts less."""

@@ -416,6 +416,7 @@ def sequential_odometry(
     revisit_age: int | None = 100,
     max_correction: tuple[float, float] = (0.03, 0.15),
     max_revisit_correction: tuple[float, float] = (1.0, 0.15),
+    confirm_revisits: bool = True,
     progress: bool = False,
     **options,
 ) -> SequentialOdometry:
@@ -451,6 +452,11 @@ def sequential_odometry(
        that the drifted keyframes do not pull the pose back. While the robot stays on the old
        map the revisit match is tried first from P_i⁻ (one match per scan; ``max_correction``
        gates it there).
+       A correction beyond 5 cm / 0.57° is taken only when the scan before found the same
+       one (within that; ``confirm_revisits``): on Intel, in a log glitch (scans 0.001 s
+       apart) a scan whose predecessor had failed to match snapped afresh by 4° on top of a
+       5.6° step on the old map and left a 7° heading error to the end of the log (relations
+       0.119 m; 0.026 m with the confirmation).
        ``revisit_age=None`` turns revisits off (local map only).
 
     New keyframes follow the scan-to-keyframe rule; ``relative`` is then T_k⁻¹ P_i for the
@@ -473,6 +479,7 @@ def sequential_odometry(
         max_correction: (m, rad) largest disagreement of a map or keyframe match with the
             one-step prediction (only with an ``init``).
         max_revisit_correction: (m, rad) largest correction of a revisit match.
+        confirm_revisits: take a large revisit correction only when the scan before agrees.
         progress: show a tqdm progress bar.
         **options: matcher options, as for :func:`match_scans`.
 
@@ -558,6 +565,7 @@ def sequential_odometry(
         zero = np.zeros(3, dtype)
         kf_points.append(_world_points(_take(host, 0), poses[0]))
         local_start = 0  # first keyframe of the local map
+        pending = None  # (scan, correction) of the last unconfirmed revisit
 
         def map_match(ids, pose: np.ndarray, i: int, config: PLICPConfig):
             view = render_scan(
@@ -606,6 +614,14 @@ def sequential_odometry(
                     matched[i] = ok
                     if ok:
                         hit = revisit(P_i, i, float(res.fitness) - 0.05, max_revisit_correction)
+                    if hit is not None and not _within(hit[1], _RESTART_CORRECTION):
+                        # a large correction is taken only when the scan before found the same one
+                        confirmed = pending is not None and pending[0] == i - 1 and _within(
+                            relative_poses(pending[1][None], hit[1][None])[0], _RESTART_CORRECTION
+                        )
+                        pending = (i, hit[1])
+                        if not confirmed and confirm_revisits:
+                            hit = None
                 if hit is not None:
                     P_i, T_fix, res = hit
                     revisited[i] = True
