@@ -301,7 +301,7 @@ def test_gradient_through_reference_lines_is_finite_at_degenerate_points():
         L = reference_lines(s, normal_window=2)
         return jnp.sum(L.normals * L.centres)
 
-    g = jax.grad(f)(scan.ranges)
+    g = jax.jit(jax.grad(f))(scan.ranges)
     assert np.all(np.isfinite(np.asarray(g)))
 
 
@@ -376,7 +376,9 @@ def test_censi_covariance_equals_the_sandwich_with_autodiff_range_derivatives(ra
     lines3 = jnp.concatenate([lines.normals, P._dot(lines.normals, lines.centres)[:, None]], axis=-1)
     pr = P._project(x, b.points(), n1, full, a.angle_min, a.angle_increment, cfg.window)
     asc = P._associate_at(pr, 0.05, b.valid, P._point_table(lines, full, cfg.window), lines3, n1, full, cfg)
-    cov, Hc, J = P._censi_covariance(x, a, b, lines, asc, None, asc.rms, 1e-12, jnp.zeros(3), 1e2, range_noise)
+    cov, Hc, J = jax.jit(P._censi_covariance, static_argnums=(5, 9, 10))(
+        x, a, b, lines, asc, None, asc.rms, 1e-12, jnp.zeros(3), 1e2, range_noise
+    )
     inl = np.asarray(asc.inl)
     jj, u2 = np.asarray(asc.j)[inl], np.stack([np.cos(b.angles()), np.sin(b.angles())], -1)[inl]
 
@@ -386,10 +388,10 @@ def test_censi_covariance_equals_the_sandwich_with_autodiff_range_derivatives(ra
         return jnp.sum(L.normals[jj] * (q - L.centres[jj]), -1)
 
     z1, z2 = jnp.where(a.valid, a.ranges, 0.0), b.ranges[inl]
-    Jz = np.concatenate([np.asarray(m) for m in jax.jacfwd(residuals, argnums=(0, 1))(z1, z2)], axis=1)
+    Jz = np.concatenate([np.asarray(m) for m in jax.jit(jax.jacfwd(residuals, argnums=(0, 1)))(z1, z2)], axis=1)
     zs = np.concatenate([z1, z2])
     v = np.ones(zs.size) if range_noise is None else np.maximum(1.0, zs * range_noise[1] / range_noise[0]) ** 2
-    r, Jx = np.asarray(residuals(z1, z2)), np.asarray(J)[inl]
+    r, Jx = np.asarray(jax.jit(residuals)(z1, z2)), np.asarray(J)[inl]
     sigma2 = np.sum(r * r) / np.sum(Jz**2 * v) * r.size / (r.size - 3)
     H, B = Jx.T @ Jx, Jx.T @ Jz
     Hi = np.linalg.inv(H)
