@@ -352,13 +352,9 @@ def _window_moments(scan: LaserScan, full, h: int) -> Float[Array, "6 n"]:
 def _wide_normals(scan: LaserScan, full, h: int) -> Float[Array, "n 2"]:
     """Normals of the :func:`reference_lines` fits over ``h`` beams each side (zero where a fit
     fails), from :func:`_window_moments`: for the degeneracy test only."""
-    s0, sx, sy, sxx, syy, sxy = _window_moments(scan, full, h)
-    cnt = jnp.maximum(s0, 1.0)
-    mx, my = sx / cnt, sy / cnt
-    a, b = 2.0 * (sxy - cnt * mx * my), (sxx - cnt * mx * mx) - (syy - cnt * my * my)
-    spread = a * a + b * b > 0
-    phi = 0.5 * jnp.arctan2(jnp.where(spread, a, 0.0), jnp.where(spread, b, 1.0))
-    ok = scan.valid & (s0 >= 2) & spread
+    mom = _window_moments(scan, full, h)
+    _, phi, _, _, spread = _tls(*mom)
+    ok = scan.valid & (mom[0] >= 2) & spread
     return jnp.where(ok[:, None], jnp.stack([-jnp.sin(phi), jnp.cos(phi)], axis=-1), 0.0)
 
 
