@@ -10,7 +10,7 @@ pty), in one of two strategies:
   first to the last tilt, polling the unit's position after every scan (a poll whose round trip
   exceeds a quarter scan period is repeated: its time is too uncertain); each beam's tilt is
   interpolated linearly in time between the polled positions (plus the departure and arrival
-  implied by the commanded speed, :func:`_with_ends`), at the scan's (TM-synchronised)
+  implied by the unit's speed, :func:`_with_ends`), at the scan's (TM-synchronised)
   time plus ``beam_time_step`` × its index — the mirror measures step AMIN + i at
   t₀ + i · period / ARES (66.6 ms from the first to the last beam of a URG-04LX scan, during which a
   sweep at one 0.5° step per scan turns the laser by 0.33°). Scans are read until one starts after
@@ -430,15 +430,13 @@ def _with_ends(ts: np.ndarray, ph: np.ndarray, speed: float, still: float) -> tu
         speed = abs(ph[a] - ph[b]) / (ts[a] - ts[b])
     t_dep = ts[b] - abs(ph[b] - ph[0]) / speed
     t_arr = ts[a] + abs(ph[-1] - ph[a]) / speed
-    ts_out, ph_out = list(ts), list(ph)
-    if b > 0 and ts[b - 1] < t_dep < ts[b]:
-        ts_out.insert(b, t_dep)
-        ph_out.insert(b, ph[0])
-    if a + 1 < ts.size and ts[a] < t_arr < ts[a + 1]:
-        k = a + 1 + (len(ts_out) - ts.size)
-        ts_out.insert(k, t_arr)
-        ph_out.insert(k, ph[-1])
-    return np.asarray(ts_out), np.asarray(ph_out)
+    extra = [(t_dep, ph[0])] if b > 0 and ts[b - 1] < t_dep < ts[b] else []
+    extra += [(t_arr, ph[-1])] if a + 1 < ts.size and ts[a] < t_arr < ts[a + 1] else []
+    if not extra:
+        return ts, ph
+    t_all = np.concatenate([ts, [t for t, _ in extra]])
+    order = np.argsort(t_all, kind="stable")  # the added times lie strictly inside their gaps
+    return t_all[order], np.concatenate([ph, [p for _, p in extra]])[order]
 
 
 def acquire(

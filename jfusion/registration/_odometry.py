@@ -565,7 +565,7 @@ def sequential_odometry(
         zero = np.zeros(3, dtype)
         kf_points.append(_world_points(_take(host, 0), poses[0]))
         local_start = 0  # first keyframe of the local map
-        pending = None  # (scan, correction) of the last unconfirmed revisit
+        pending = None  # (scan, correction) of the last large fresh revisit correction
 
         def map_match(ids, pose: np.ndarray, i: int, config: PLICPConfig):
             view = render_scan(
@@ -614,13 +614,13 @@ def sequential_odometry(
                     matched[i] = ok
                     if ok:
                         hit = revisit(P_i, i, float(res.fitness) - 0.05, max_revisit_correction)
-                    if hit is not None and not _within(hit[1], _RESTART_CORRECTION):
+                    if confirm_revisits and hit is not None and not _within(hit[1], _RESTART_CORRECTION):
                         # a large correction is taken only when the scan before found the same one
                         confirmed = pending is not None and pending[0] == i - 1 and _within(
                             relative_poses(pending[1][None], hit[1][None])[0], _RESTART_CORRECTION
                         )
                         pending = (i, hit[1])
-                        if not confirmed and confirm_revisits:
+                        if not confirmed:
                             hit = None
                 if hit is not None:
                     P_i, T_fix, res = hit

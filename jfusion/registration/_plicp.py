@@ -425,6 +425,7 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: b
     else:
         mom = jnp.sum(terms, axis=-1)
     off, phi, rss, major, spread = _tls(*mom)
+    count = mom[0]
     if split_corners:
         off_l, phi_l, rss_l, major_l, spread_l = _tls(*left)
         off_r, phi_r, rss_r, major_r, spread_r = _tls(*right)
@@ -446,8 +447,9 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: b
         phi = jnp.where(split, jnp.where(use_l, phi_l, phi_r), phi)
         major = jnp.where(split, jnp.where(use_l, major_l, major_r), major)
         spread = jnp.where(split, jnp.where(use_l, spread_l, spread_r), spread)
+        count = jnp.where(split, n_h, count)
     nrm = jnp.stack([-jnp.sin(phi), jnp.cos(phi)], axis=-1)
-    ok = valid & (jnp.sum(w, axis=-1) >= 2) & spread
+    ok = valid & (count >= 2) & spread
     return ReferenceLines(points=p, centres=p + off, normals=nrm, ok=ok, weights=w, extent=major)
 
 
