@@ -37,7 +37,7 @@ from jaxtyping import Array, Bool, Float
 from ..cameras import AbstractCamera
 from ..errors import InputError, ShapeError
 from ..geometry import SE2, SE3, lift_se2, se2_xytheta
-from ..kernels import GridSpec, VoteResult, bilinear, camera2_pose, camera_rays, epipolar_vote, ncc, raycast, warp
+from ..kernels import GridSpec, VoteResult, bilinear, camera_rays, epipolar_vote, ncc, raycast, warp
 from ..lines import LineParams, Segments, extract_lines
 from ..model import LocalModel
 from ..registration import AnnealSchedule, RegistrationResult2D, SmallNormal, match_hausdorff
@@ -228,10 +228,18 @@ def _device_part(seg1, seg2, odometry, image1, image2, camera1, camera2, rig, ra
 
 
 def _photometric_residuals(y, args):
-    """rᵢ = ψ(I₂(π₂(T_camera2_laser1(y) Pᵢ)) − I₁(pᵢ)), ψ(r) = r / √(1 + r²/c²); 0 where invalid."""
-    P, valid, i1, image2, camera2, rig, c = args
-    _, T_l1_c2 = camera2_pose(rig, lift_se2(SE2.from_xy_theta(y[0], y[1], y[2])))
-    uv, ok = camera2.project(T_l1_c2.inverse().apply(P))
+    """rᵢ = ψ(I₂(π₂(T_camera2_laser1(y) Pᵢ)) − I₁(pᵢ)), ψ(r) = r / √(1 + r²/c²); 0 where invalid.
+
+    T_camera2_laser1(y) = T_camera_laser · T_laser1_laser2(y)⁻¹ is applied as
+    R_cl Rz(θ)ᵀ (P − (x, y, 0)) + t_cl, written out per point on component-major P (3, N) with the
+    rig's R_cl, t_cl fixed: composing jaxlie poses inside the solve costs ~20 scalar kernels per
+    evaluation and its per-point quaternion product a gather and a 4 × 4 contraction on XLA CPU.
+    """
+    P, valid, i1, image2, camera2, R, t, c = args
+    cs, sn = jnp.cos(y[2]), jnp.sin(y[2])
+    dx, dy = P[0] - y[0], P[1] - y[1]
+    q = (cs * dx + sn * dy, cs * dy - sn * dx, P[2])
+    uv, ok = camera2.project(jnp.stack([R[i, 0] * q[0] + R[i, 1] * q[1] + R[i, 2] * q[2] + t[i] for i in range(3)], -1))
     r = bilinear(image2, uv[:, 0], uv[:, 1]) - i1
     r = jnp.where(valid & ok, r, 0.0)
     return r / jnp.sqrt(1.0 + (r / c) ** 2)
@@ -248,7 +256,9 @@ def _refine_motion(T0: SE2, model, image1, image2, camera1, camera2, rig, rays1,
     y0 = se2_xytheta(T0)
     dtype = jnp.result_type(y0.dtype, image1.dtype)
     y0 = y0.astype(dtype)
-    args = (hit.point.astype(dtype), hit.valid, i1.astype(dtype), image2.astype(dtype), camera2, rig,
+    T_cl = rig.T_camera_laser
+    args = (hit.point.T.astype(dtype), hit.valid, i1.astype(dtype), image2.astype(dtype), camera2,
+            T_cl.rotation().as_matrix().astype(dtype), T_cl.translation().astype(dtype),
             jnp.asarray(config.refine_scale, dtype))
     solver = optx.GaussNewton(rtol=config.refine_tol, atol=config.refine_tol, linear_solver=SmallNormal())
     sol = optx.least_squares(
