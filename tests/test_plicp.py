@@ -253,6 +253,29 @@ def test_corridor_keeps_the_guess_along_the_axis():
     assert abs(float(res.T.translation()[0]) + 0.2) > 0.01
 
 
+def test_float32_corridor_covariances_are_positive_semidefinite():
+    """In float32 the projected-out corridor axis comes back from the eigendecomposition as
+    ~eps · λ_max; inverting it gave variances of −116 m² (25 of 64 of these pairs before the fix).
+    Now every covariance is PSD to rounding and keeps the large variance along the axis."""
+    rng = np.random.default_rng(5)
+    a, b = [], []
+    for _ in range(24):
+        p1 = (0.0, rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3))
+        p2 = (rng.uniform(-0.3, 0.3), p1[1] + rng.uniform(-0.1, 0.1), p1[2] + rng.uniform(-0.05, 0.05))
+        a.append(make_scan(URG_04LX, CORRIDOR, p1, rng))
+        b.append(make_scan(URG_04LX, CORRIDOR, p2, rng))
+
+    def f32(s):
+        return jax.tree.map(lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x, stack(s))
+
+    res = jax.jit(jax.vmap(plicp))(f32(a), f32(b))
+    assert res.covariance.dtype == jnp.float32
+    assert np.all(np.asarray(res.result) == RESULTS.degenerate)
+    w = np.linalg.eigvalsh(np.asarray(res.covariance, np.float64))
+    assert w.min() > -1e-6 * w.max()
+    assert np.all(w[:, -1] >= 50.0) and np.all(w[:, 0] < 1e-3)
+
+
 @pytest.mark.parametrize("case", ["empty", "all_invalid", "no_overlap"])
 def test_failure_codes_never_nan(case):
     rng = np.random.default_rng(3)

@@ -649,7 +649,9 @@ def _censi_covariance(
         A = Hc / s2 + prior
         mid_total = sigma2 * mid / (s2 * s2) + prior
     lam, V = jnp.linalg.eigh(A)
-    keep = lam > 1e-9 * jnp.maximum(lam[-1], jnp.finfo(dtype).tiny)
+    # an eigenvalue within rounding of 0 (a projected-out null direction comes back as ~eps·λ_max)
+    # is no information: inverting it gave float32 covariances with negative variances
+    keep = lam > max(1e-9, 32 * float(jnp.finfo(dtype).eps)) * jnp.maximum(lam[-1], jnp.finfo(dtype).tiny)
     Ainv = (V * jnp.where(keep, 1.0 / jnp.where(keep, lam, 1.0), 0.0)[None, :]) @ V.T
     # directions without information: a huge (finite) variance
     unknown = (V * jnp.where(keep, 0.0, max_variance)[None, :]) @ V.T
