@@ -276,6 +276,27 @@ def test_float32_corridor_covariances_are_positive_semidefinite():
     assert np.all(w[:, -1] >= 50.0) and np.all(w[:, 0] < 1e-3)
 
 
+def test_tls_normals_equal_the_angle_formula():
+    """The half-angle normals of _tls equal n = (−sin φ, cos φ), φ = ½ atan2(2 S_xy, S_xx − S_yy),
+    in all four quadrants of (a, b) and on their boundaries."""
+    from jfusion.registration._plicp import _tls
+
+    rng = np.random.default_rng(0)
+    m = rng.standard_normal((6, 4000))
+    s0 = np.full(4000, 5.0)
+    sx, sy, sxx, syy, sxy = m[1], m[2], np.abs(m[3]) + 3, np.abs(m[4]) + 3, m[5]
+    # boundaries: S_xy = 0 with either sign of b, S_xx = S_yy with either sign of a
+    sxy[:20] = sx[:20] * sy[:20] / 5.0
+    syy[20:40] = sxx[20:40] - sx[20:40] ** 2 / 5.0 + sy[20:40] ** 2 / 5.0
+    _, nrm, *_ = _tls(*(jnp.asarray(v) for v in (s0, sx, sy, sxx, syy, sxy)))
+    cx, cy = sx / 5.0, sy / 5.0
+    a = 2.0 * (sxy - 5.0 * cx * cy)
+    b = (sxx - 5.0 * cx * cx) - (syy - 5.0 * cy * cy)
+    phi = 0.5 * np.arctan2(a, b)
+    np.testing.assert_allclose(np.asarray(nrm), np.stack([-np.sin(phi), np.cos(phi)], -1), atol=1e-12)
+    assert np.all(np.asarray(nrm)[:, 1] >= 0.0)
+
+
 @pytest.mark.parametrize("case", ["empty", "all_invalid", "no_overlap"])
 def test_failure_codes_never_nan(case):
     rng = np.random.default_rng(3)

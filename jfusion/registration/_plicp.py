@@ -79,6 +79,7 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from .. import geometry
+from .._fastmath import atan2 as _atan2
 from .._smallops import dot as _dot
 from ..losses import AbstractLoss, HuberLoss
 from ..errors import InputError
@@ -353,21 +354,37 @@ def _wide_normals(scan: LaserScan, full, h: int) -> Float[Array, "n 2"]:
     """Normals of the :func:`reference_lines` fits over ``h`` beams each side (zero where a fit
     fails), from :func:`_window_moments`: for the degeneracy test only."""
     mom = _window_moments(scan, full, h)
-    _, phi, _, _, spread = _tls(*mom)
+    _, nrm, _, _, spread = _tls(*mom)
     ok = scan.valid & (mom[0] >= 2) & spread
-    return jnp.where(ok[:, None], jnp.stack([-jnp.sin(phi), jnp.cos(phi)], axis=-1), 0.0)
+    return jnp.where(ok[:, None], nrm, 0.0)
 
 
 def _tls(s0, sx, sy, sxx, syy, sxy):
-    """TLS line of weighted moments about p: (centroid offset, φ, RSS, major scatter, spread > 0)."""
+    """TLS line of weighted moments about p: (centroid offset, unit normal, RSS, major scatter,
+    spread > 0).
+
+    The normal is n = (−sin φ, cos φ), φ = ½ atan2(a, b), a = 2 S_xy, b = S_xx − S_yy, from the
+    half-angle formulas with ρ = √(a² + b²): cos φ = √((ρ + b)/2ρ) and sin φ = a/(2ρ cos φ) for
+    b ≥ 0, else sin φ = ±√((ρ − b)/2ρ) (the sign of a) and cos φ = |a|/(2ρ |sin φ|) — no
+    trigonometry (XLA CPU evaluates it per element) and no cancellation. (0, 1) where ρ = 0.
+    """
     cnt = jnp.maximum(s0, 1.0)
     mx, my = sx / cnt, sy / cnt
     sxx, syy, sxy = sxx - cnt * mx * mx, syy - cnt * my * my, sxy - cnt * mx * my
     a, b = 2.0 * sxy, sxx - syy
-    spread = a * a + b * b > 0
-    phi = 0.5 * jnp.arctan2(jnp.where(spread, a, 0.0), jnp.where(spread, b, 1.0))
-    root = 0.5 * jnp.sqrt(jnp.where(spread, a * a + b * b, 0.0))
-    return jnp.stack([mx, my], axis=-1), phi, 0.5 * (sxx + syy) - root, 0.5 * (sxx + syy) + root, spread
+    rho2 = a * a + b * b
+    spread = rho2 > 0
+    rho = jnp.sqrt(jnp.where(spread, rho2, 1.0))
+    a, b = jnp.where(spread, a, 0.0), jnp.where(spread, b, 1.0)
+    pos = b >= 0
+    big = jnp.sqrt((rho + jnp.abs(b)) / (2.0 * rho))  # |cos φ| for b ≥ 0, |sin φ| otherwise, ≥ √½
+    small = jnp.abs(a) / (2.0 * rho * big)
+    sign = jnp.where(a < 0, -1.0, 1.0)
+    cos_phi = jnp.where(pos, big, small)
+    sin_phi = sign * jnp.where(pos, small, big)
+    root = 0.5 * jnp.where(spread, rho, 0.0)
+    nrm = jnp.stack([-sin_phi, cos_phi], axis=-1)
+    return jnp.stack([mx, my], axis=-1), nrm, 0.5 * (sxx + syy) - root, 0.5 * (sxx + syy) + root, spread
 
 
 # split a window's fit when F = ((RSS − RSS_h)/(W − W_h)) / (RSS_h/(W_h − 2)) exceeds the 99th
@@ -424,11 +441,11 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: b
         mom, right = left + rest, rest + terms[..., h]
     else:
         mom = jnp.sum(terms, axis=-1)
-    off, phi, rss, major, spread = _tls(*mom)
+    off, nrm, rss, major, spread = _tls(*mom)
     count = mom[0]
     if split_corners:
-        off_l, phi_l, rss_l, major_l, spread_l = _tls(*left)
-        off_r, phi_r, rss_r, major_r, spread_r = _tls(*right)
+        off_l, nrm_l, rss_l, major_l, spread_l = _tls(*left)
+        off_r, nrm_r, rss_r, major_r, spread_r = _tls(*right)
         big = jnp.finfo(r.dtype).max
 
         def mean_square(rss_h, n_h, spread_h):
@@ -444,11 +461,10 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: b
         keep = jnp.where(use_l[:, None], k[None, :] <= h, k[None, :] >= h)
         w = jnp.where(split[:, None], w * keep, w)
         off = jnp.where(split[:, None], jnp.where(use_l[:, None], off_l, off_r), off)
-        phi = jnp.where(split, jnp.where(use_l, phi_l, phi_r), phi)
+        nrm = jnp.where(split[:, None], jnp.where(use_l[:, None], nrm_l, nrm_r), nrm)
         major = jnp.where(split, jnp.where(use_l, major_l, major_r), major)
         spread = jnp.where(split, jnp.where(use_l, spread_l, spread_r), spread)
         count = jnp.where(split, n_h, count)
-    nrm = jnp.stack([-jnp.sin(phi), jnp.cos(phi)], axis=-1)
     ok = valid & (count >= 2) & spread
     return ReferenceLines(points=p, centres=p + off, normals=nrm, ok=ok, weights=w, extent=major)
 
@@ -482,7 +498,7 @@ def _project(x, p2, n: int, full, angle_min, inc, window: int) -> _Projection:
     c, s = jnp.cos(x[2]), jnp.sin(x[2])
     q = jnp.stack([c * p2[:, 0] - s * p2[:, 1] + x[0], s * p2[:, 0] + c * p2[:, 1] + x[1]], axis=-1)
     period = 2.0 * math.pi / jnp.abs(inc)
-    u = (jnp.arctan2(q[:, 1], q[:, 0]) - angle_min) / inc
+    u = (_atan2(q[:, 1], q[:, 0]) - angle_min) / inc  # within 2e-6 rad: only the rounded index is kept
     u = u - period * jnp.round((u - 0.5 * (n - 1)) / period)
     k = jnp.round(u).astype(jnp.int32)
     k = jnp.where(full, jnp.mod(k, n), k)
@@ -514,7 +530,8 @@ def _z(x):
 
 def _moment_residuals(x, args):
     L, x0, inv_sigma = args
-    r = L.T @ _z(x)
+    z = _z(x)
+    r = L[0] * z[0] + L[1] * z[1] + L[2] * z[2] + L[3] * z[3] + L[4] * z[4]  # Lᵀz, no tiny dot
     if inv_sigma is None:
         return r
     d = jnp.concatenate([x[:2] - x0[:2], geometry.wrap_angle(x[2:] - x0[2:])])
@@ -549,8 +566,12 @@ def _associate_at(pr: _Projection, tau, v2, points, lines3, n1, full, cfg: PLICP
 def _moment_factor(p2, a: _Association, w):
     """L with L Lᵀ = M = Σ w φ φᵀ (5×5), by an unrolled LDLᵀ (M is PSD, maybe singular)."""
     nx, ny = a.nrm[:, 0], a.nrm[:, 1]
-    phi = jnp.stack([nx, ny, nx * p2[:, 0] + ny * p2[:, 1], ny * p2[:, 0] - nx * p2[:, 1], -a.nc], axis=-1)
-    M = (phi * w[:, None]).T @ phi
+    phi = [nx, ny, nx * p2[:, 0] + ny * p2[:, 1], ny * p2[:, 0] - nx * p2[:, 1], -a.nc]
+    # the 15 distinct sums as reductions over the points (a (m, 5)ᵀ(m, 5) dot, batched under vmap,
+    # took ~14 % of a URG-04LX match on XLA CPU)
+    wphi = [w * f for f in phi]
+    upper = {(i, k): jnp.sum(wphi[i] * phi[k]) for i in range(5) for k in range(i, 5)}
+    M = jnp.stack([jnp.stack([upper[min(i, k), max(i, k)] for k in range(5)]) for i in range(5)])
     L, d, _ = _ldl(M, 16 * jnp.finfo(M.dtype).eps)
     cols = []
     for j in range(5):
