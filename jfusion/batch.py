@@ -507,7 +507,9 @@ def plicp_pairs(
         chunk_size, devices, vmap_size: as in :func:`batch_map`. Vmapped pairs iterate until the
             slowest of them converges, but a round of a vmapped group costs little more than a
             round of one pair: groups of ``vmap_size=8`` are the fastest on a CPU (see
-            ``jfusion bench --suite batch``); on an accelerator vmap the whole batch.
+            ``jfusion bench --suite batch``); on an accelerator vmap the whole batch. On one
+            device :func:`jfusion.registration.plicp_batch` is faster still: its lanes take the
+            next pair as soon as their match converges (no group waits for its slowest pair).
 
     Returns:
         :class:`jfusion.registration.RegistrationResult2D` with a leading batch axis B.

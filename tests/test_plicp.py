@@ -14,7 +14,7 @@ from jfusion import geometry
 from jfusion._bench._registration import _cast, _room, ckdtree_plicp
 from jfusion._bench._registration import _free as _bench_free
 from jfusion.errors import InputError
-from jfusion.registration import RESULTS, PLICPConfig, match_scans, plicp, reference_lines
+from jfusion.registration import RESULTS, PLICPConfig, match_scans, plicp, plicp_batch, reference_lines
 from jfusion.scan import SICK_PLS, URG_04LX, SensorProfile
 
 # ---------------------------------------------------------------- analytic polygon worlds (NumPy)
@@ -189,6 +189,37 @@ def test_vmap_matches_loop(synthetic):
         np.testing.assert_allclose(one.T.parameters(), res.T.parameters()[k], atol=1e-9)
         np.testing.assert_allclose(one.covariance, res.covariance[k], rtol=1e-6, atol=1e-12)
         assert int(one.result) == int(res.result[k]) and int(one.steps) == int(res.steps[k])
+
+
+def test_plicp_batch_refills_lanes_and_equals_plicp_pair_by_pair(synthetic):
+    """plicp_batch with 3 lanes (so that lanes are refilled many times) gives every pair the
+    rounds and results of (vmapped) plicp, failures included (an empty scan, no overlap)."""
+    profile, s1, s2, guess, _, _ = synthetic
+    if profile is not URG_04LX:
+        pytest.skip("one profile is enough (compile time)")
+    ranges = np.asarray(s2.ranges).copy()
+    ranges[3] = np.nan  # pair 3: nothing valid in scan 2
+    b = dataclasses.replace(s2, ranges=jnp.asarray(ranges), valid=jnp.asarray(np.isfinite(ranges) & np.asarray(s2.valid)))
+    x0 = np.asarray(guess).copy()
+    x0[7] = (30.0, 0.0, 0.0)  # pair 7: moved out of the room, no overlap
+    got = plicp_batch(s1, b, init=jnp.asarray(x0), lanes=3)
+    want = batched(s1, b, jnp.asarray(x0))  # the fixture's compiled vmap of plicp
+    assert int(got.result[3]) == RESULTS.empty_input and int(got.result[7]) == RESULTS.no_overlap
+    np.testing.assert_array_equal(np.asarray(got.steps), np.asarray(want.steps))
+    np.testing.assert_array_equal(np.asarray(got.result), np.asarray(want.result))
+    np.testing.assert_allclose(np.asarray(got.T.parameters()), np.asarray(want.T.parameters()), atol=1e-9)
+    cov, fin = np.asarray(want.covariance), np.isfinite(np.asarray(want.covariance))
+    np.testing.assert_array_equal(np.isfinite(np.asarray(got.covariance)), fin)
+    np.testing.assert_allclose(np.asarray(got.covariance)[fin], cov[fin], rtol=1e-6, atol=1e-12)
+    assert len(set(np.asarray(got.steps).tolist())) > 3  # lanes did finish at different rounds
+    with pytest.raises(InputError, match="lanes"):
+        plicp_batch(s1, b, lanes=0)
+    with pytest.raises(InputError, match="init"):
+        plicp_batch(s1, b, init=jnp.zeros((3, 3)))
+    with pytest.raises(InputError, match="batches of scans"):
+        plicp_batch(jax.tree.map(lambda v: v[0], s1), jax.tree.map(lambda v: v[0], b))
+    with pytest.raises(InputError, match="empty"):
+        plicp_batch(*jax.tree.map(lambda v: v[:0], (s1, b)))
 
 
 @pytest.mark.slow

@@ -4,12 +4,12 @@ Open3D point-to-plane ICP with z = 0 when ``import open3d`` works), on the same 
 Pairs: an L-shaped room with three boxes, exact ray casting (NumPy), range noise of the sensor,
 motions of σ = (8 cm, 8 cm, 2.3°) with the identity as the initial guess. 360 beams: a full-circle
 1° lidar (σ = 1 cm); 682 beams: the URG-04LX profile (σ = max(1 cm, 1 % r), 8 % invalid).
-``jfusion_ms`` is the per-pair time of one jitted ``lax.map(..., batch_size=GROUP)`` call over all
-pairs (compile excluded): groups of ``GROUP`` pairs are vmapped (a round of a group costs little
-more than a round of one pair: the rounds are short sequences of small kernels) and the groups run
-one after another, so a slow pair holds back only its own group (a plain ``vmap`` of all pairs is
-the choice on an accelerator); the references run pair by pair (their natural use) and are timed
-on a subset in quick mode.
+``jfusion_ms`` is the per-pair time of one :func:`jfusion.registration.plicp_batch` call over all
+pairs (compile excluded): ``lanes`` = 8 matches run vmapped (a round of 8 costs little more than a
+round of one pair: the rounds are short sequences of small kernels) and a lane whose match has
+converged takes the next pair, so no pair waits for a slower one (a plain ``vmap`` of all pairs
+runs every pair for the slowest pair's rounds: 1.65x slower per pair on the URG pairs); the
+references run pair by pair (their natural use) and are timed on a subset in quick mode.
 ``error`` is the median translational error (mm) of jfusion's estimate.
 """
 
@@ -22,8 +22,6 @@ import numpy as np
 
 from . import Row, time_ms
 
-
-GROUP = 8  # pairs vmapped together (8–16 beat 1 and 32 at 360 beams on a shared 2-core CPU)
 
 
 def _room() -> np.ndarray:
@@ -135,7 +133,7 @@ def _err(est, gt):
 def run(*, quick: bool) -> list[Row]:
     import jax
 
-    from ..registration import plicp
+    from ..registration import plicp_batch
     from ..scan import URG_04LX, SensorProfile
 
     lidar360 = SensorProfile(
@@ -145,7 +143,9 @@ def run(*, quick: bool) -> list[Row]:
     n = 200 if quick else 1000
     n_ref = 20 if quick else 200
     rows = []
-    fn = jax.jit(lambda a, b: jax.lax.map(lambda ab: plicp(*ab), (a, b), batch_size=GROUP))
+    def fn(a, b):
+        return plicp_batch(a, b)
+
     for profile in (lidar360, URG_04LX):
         r1, r2, gt = _pairs(profile, n, 0)
         s1 = _stack(profile, r1)

@@ -30,6 +30,7 @@ from ._plicp import (
     ReferenceLines as ReferenceLines,
     SmallNormal as SmallNormal,
     plicp as plicp,
+    plicp_batch as plicp_batch,
     reference_lines as reference_lines,
 )
 from ._posegraph import (
@@ -64,6 +65,7 @@ __all__ = [
     "ReferenceLines",
     "SmallNormal",
     "plicp",
+    "plicp_batch",
     "reference_lines",
     "MATCHERS",
     "match_scans",

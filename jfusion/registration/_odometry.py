@@ -35,7 +35,7 @@ import numpy as np
 from .. import geometry
 from ..errors import InputError
 from ..scan import LaserScan
-from ._plicp import PLICPConfig, plicp
+from ._plicp import PLICPConfig, plicp, plicp_batch
 from ._result import RESULTS, RegistrationResult2D
 
 __all__ = [
@@ -121,12 +121,9 @@ def _plicp_config(options: dict) -> PLICPConfig:
     return cfg
 
 
-@eqx.filter_jit
 def _plicp_batch(scans1: LaserScan, scans2: LaserScan, x0, cfg: PLICPConfig) -> RegistrationResult2D:
-    def one(a, b, x):
-        return plicp(a, b, init=geometry.se2(x[0], x[1], x[2]), config=cfg)
-
-    return jax.vmap(one)(scans1, scans2, x0)
+    # lanes refilled as matches converge: a plain vmap runs every pair for the slowest one's rounds
+    return plicp_batch(scans1, scans2, init=x0, config=cfg)
 
 
 @functools.lru_cache(maxsize=16)

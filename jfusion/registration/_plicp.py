@@ -40,7 +40,9 @@ comes within ``tolerance`` of where it was one to six rounds before: it stopped 
 between neighbouring reference lines make the association cycle (with a period of 2–6 rounds and
 an amplitude of ~10⁻⁵ m, seen on noisy scans). The whole match is a pure JAX function of static
 shapes: it jits and vmaps over scan pairs (each round of a vmapped batch costs about as much as a
-round of one pair on a CPU: the rounds are short sequences of small kernels).
+round of one pair on a CPU: the rounds are short sequences of small kernels). A vmapped batch runs
+every pair for the slowest pair's rounds; :func:`plicp_batch` runs a few lanes at a time and
+refills a lane with the next pair as soon as its match converges.
 
 **Covariance.** Censi's closed form (ICRA 2007) in its Gauss–Newton form: with H = Σ J_jᵀ J_j
 (J_j = ∂r_j/∂(x, y, θ)) and g_jk = ∂r_j/∂z_k the derivative of residual j with respect to every
@@ -86,7 +88,7 @@ from ..errors import InputError
 from ..scan import LaserScan
 from ._result import RESULTS, RegistrationResult2D
 
-__all__ = ["PLICPConfig", "ReferenceLines", "SmallNormal", "plicp", "reference_lines"]
+__all__ = ["PLICPConfig", "ReferenceLines", "SmallNormal", "plicp", "plicp_batch", "reference_lines"]
 
 
 def _ldl(M, tol: float):
@@ -716,83 +718,239 @@ def plicp(
         >>> res = plicp(scan_a, scan_b, init=geometry.se2(0.1, 0.0, 0.0))   # doctest: +SKIP
         >>> res.T.translation(), res.fitness, RESULTS.name(res.result)      # doctest: +SKIP
     """
-    cfg = PLICPConfig() if config is None else config
-    if not isinstance(cfg, PLICPConfig):
-        raise InputError(f"config: expected a PLICPConfig, got {type(cfg).__name__}")
+    cfg = _check_config(config)
     if not isinstance(scan1, LaserScan) or not isinstance(scan2, LaserScan):
         raise InputError("scan1/scan2: expected jfusion LaserScan objects")
     if scan1.ranges.ndim != 1 or scan2.ranges.ndim != 1:
         raise InputError(
             f"scan1/scan2: expected single scans, got ranges of shape {scan1.ranges.shape} and "
-            f"{scan2.ranges.shape}; jax.vmap plicp over batches"
+            f"{scan2.ranges.shape}; jax.vmap plicp over batches (or use plicp_batch)"
         )
     if init is not None and not isinstance(init, geometry.SE2):
         raise InputError(f"init: expected a jaxlie SE2 (T_1_2), got {type(init).__name__}")
     dtype = jnp.result_type(scan1.ranges.dtype, scan2.ranges.dtype)
     x0 = jnp.zeros(3, dtype) if init is None else geometry.se2_xytheta(init).astype(dtype)
+    pair, state0 = _setup(scan1, scan2, x0, cfg)
+    state = jax.lax.while_loop(lambda st: ~_finished(st, cfg), lambda st: _round(pair, st, cfg), state0)
+    return _finish(scan1, scan2, pair, state, cfg)
+
+
+def plicp_batch(
+    scans1: LaserScan,
+    scans2: LaserScan,
+    *,
+    init=None,
+    config: PLICPConfig | None = None,
+    lanes: int | None = None,
+) -> RegistrationResult2D:
+    """:func:`plicp` of B scan pairs, ``lanes`` matches at a time, each lane taking the next pair as
+    soon as its match has converged.
+
+    ``jax.vmap(plicp)`` runs every pair for as many rounds as the slowest pair of the batch needs
+    (a vmapped ``while`` loop); here the rounds of ``lanes`` pairs are vmapped and a lane whose
+    match has finished is refilled with the next pair, so the batch costs about Σ rounds / lanes
+    vmapped rounds instead of max rounds. Each pair gets exactly the rounds and results of
+    :func:`plicp` (its setup and its final association, degeneracy test and covariance are vmapped
+    over the whole batch). On 200 URG-04LX pairs the rounds are 7.7 per pair on average, 11.7 for
+    the slowest of 8 and up to 28 for the slowest of the batch.
+
+    Args:
+        scans1: reference scans, a :class:`LaserScan` with (B, N1) ranges.
+        scans2: moving scans, (B, N2) ranges.
+        init: (B, 3) initial guesses (x, y, θ) of ``T_1_2``, a batched SE2, or ``None`` (identity).
+        config: :class:`PLICPConfig` shared by every pair.
+        lanes: matches run at once; default 8 on a CPU (a vmapped round of 8 costs little more
+            than a round of one), the whole batch elsewhere (accelerators want wide vmaps).
+
+    Returns:
+        :class:`RegistrationResult2D` with a leading batch axis B.
+
+    Raises:
+        InputError: not LaserScans, unbatched or empty batches, a bad ``init`` or ``lanes``.
+    """
+    cfg = _check_config(config)
+    if not isinstance(scans1, LaserScan) or not isinstance(scans2, LaserScan):
+        raise InputError("scans1/scans2: expected batched jfusion LaserScan objects")
+    if scans1.ranges.ndim != 2 or scans2.ranges.ndim != 2 or scans1.ranges.shape[0] != scans2.ranges.shape[0]:
+        raise InputError(
+            f"scans1/scans2: expected batches of scans with (B, N) ranges and one B, got {scans1.ranges.shape} and "
+            f"{scans2.ranges.shape}"
+        )
+    b = scans1.ranges.shape[0]
+    if b == 0:
+        raise InputError("scans1/scans2: the batch is empty")
+    dtype = jnp.result_type(scans1.ranges.dtype, scans2.ranges.dtype)
+    if init is None:
+        x0 = jnp.zeros((b, 3), dtype)
+    else:
+        x0 = geometry.se2_xytheta(init) if isinstance(init, geometry.SE2) else jnp.asarray(init)
+        if tuple(x0.shape) != (b, 3):
+            raise InputError(f"init: expected ({b}, 3) (x, y, θ) rows or a batched SE2, got shape {tuple(x0.shape)}")
+        x0 = x0.astype(dtype)
+    if lanes is None:
+        lanes = 8 if jax.default_backend() == "cpu" else b
+    if not (isinstance(lanes, int) and lanes >= 1):
+        raise InputError(f"lanes: must be a positive int, got {lanes!r}")
+    return _refill(scans1, scans2, x0, cfg, min(lanes, b))
+
+
+@eqx.filter_jit
+def _refill(scans1: LaserScan, scans2: LaserScan, x0, cfg: PLICPConfig, lanes: int) -> RegistrationResult2D:
+    b = scans1.ranges.shape[0]
+    # setup and finish in vmapped groups of ``lanes`` too: vmapped over a whole batch their window
+    # tables fall out of cache (2x slower per pair for 200 URG-04LX pairs)
+    pairs, states0 = jax.lax.map(lambda a: _setup(*a, cfg), (scans1, scans2, x0), batch_size=lanes)
+
+    def take(tree, idx):
+        return jax.tree.map(lambda v: v[idx], tree)
+
+    def where(mask, new, old):
+        return jax.tree.map(lambda n, o: jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o), new, old)
+
+    finished = jax.vmap(lambda st: _finished(st, cfg))
+    one_round = jax.vmap(lambda p, st: _round(p, st, cfg))
+
+    def body(carry):
+        lane, state, nxt, out = carry  # lane: the pair each lane holds (b: none left)
+        live = lane < b
+        idx = jnp.minimum(lane, b - 1)
+        # a pair loaded already finished (an empty scan) is written out without a round, as in plicp
+        state = where(live & ~finished(state), one_round(take(pairs, idx), state), state)
+        fin = live & finished(state)
+        out = jax.tree.map(lambda o, v: o.at[jnp.where(fin, lane, b)].set(v, mode="drop"), out, state)
+        nxt_lane = nxt + jnp.cumsum(fin, dtype=jnp.int32) - 1  # finished lanes take the next pairs in order
+        lane = jnp.where(fin, jnp.minimum(nxt_lane, b), lane)
+        state = where(fin, take(states0, jnp.minimum(lane, b - 1)), state)
+        return lane, state, nxt + jnp.sum(fin, dtype=jnp.int32), out
+
+    lane0 = jnp.arange(lanes, dtype=jnp.int32)
+    carry0 = (lane0, take(states0, lane0), jnp.asarray(lanes, jnp.int32), states0)
+    _, _, _, out = jax.lax.while_loop(lambda c: jnp.any(c[0] < b), body, carry0)
+    return jax.lax.map(lambda a: _finish(*a, cfg), (scans1, scans2, pairs, out), batch_size=lanes)
+
+
+def _check_config(config) -> PLICPConfig:
+    cfg = PLICPConfig() if config is None else config
+    if not isinstance(cfg, PLICPConfig):
+        raise InputError(f"config: expected a PLICPConfig, got {type(cfg).__name__}")
+    return cfg
+
+
+class _Pair(eqx.Module):
+    """What the rounds of one match read: the reference lines and the scan-2 points."""
+
+    lines: ReferenceLines
+    full: Bool[Array, ""]
+    points: Array  # (n1 + 2W,) complex reference points (:func:`_point_table`)
+    lines3: Float[Array, "n1 3"]  # [n, n·c] per reference beam
+    p2: Float[Array, "m 2"]
+    v2: Bool[Array, " m"]
+    x0: Float[Array, "3"]
+    angle_min: Float[Array, ""]
+    angle_increment: Float[Array, ""]
+    empty: Bool[Array, ""]
+
+
+class _State(eqx.Module):
+    """The loop state of one match: pose, its projection, threshold, recent poses, round, done."""
+
+    x: Float[Array, "3"]
+    pr: _Projection
+    tau: Float[Array, ""]
+    seen: Float[Array, "c 3"]
+    it: Int[Array, ""]
+    done: Bool[Array, ""]
+
+
+def _inv_prior(cfg: PLICPConfig, dtype):
+    if cfg.prior_sigma is None:
+        return None
+    st, sr = cfg.prior_sigma
+    return jnp.asarray([1.0 / st, 1.0 / st, 1.0 / sr], dtype)
+
+
+def _setup(scan1: LaserScan, scan2: LaserScan, x0, cfg: PLICPConfig) -> tuple[_Pair, _State]:
+    """Reference lines, point table and the state before the first round (x0 projected)."""
+    dtype = x0.dtype
     n1 = scan1.ranges.shape[0]
     lines = jax.lax.stop_gradient(reference_lines(scan1, normal_window=cfg.normal_window, split_corners=cfg.split_corners))
     full = _full_circle(n1, scan1.angle_increment)
-    points = _point_table(lines, full, cfg.window)
-    lines3 = jnp.concatenate([lines.normals, _dot(lines.normals, lines.centres)[:, None]], axis=-1)
     p2 = jax.lax.stop_gradient(scan2.points().astype(dtype))
-    v2 = scan2.valid
-    n_valid2 = jnp.sum(v2.astype(dtype))
-    empty = (jnp.sum(lines.ok) < cfg.min_correspondences) | (n_valid2 < cfg.min_correspondences)
-    sig_min = cfg.min_threshold / 3.0
-    if cfg.prior_sigma is None:
-        inv_prior = None
-    else:
-        st, sr = cfg.prior_sigma
-        inv_prior = jnp.asarray([1.0 / st, 1.0 / st, 1.0 / sr], dtype)
+    n_valid2 = jnp.sum(scan2.valid.astype(dtype))
+    pair = _Pair(
+        lines=lines,
+        full=full,
+        points=_point_table(lines, full, cfg.window),
+        lines3=jnp.concatenate([lines.normals, _dot(lines.normals, lines.centres)[:, None]], axis=-1),
+        p2=p2,
+        v2=scan2.valid,
+        x0=x0,
+        angle_min=scan1.angle_min,
+        angle_increment=scan1.angle_increment,
+        empty=(jnp.sum(lines.ok) < cfg.min_correspondences) | (n_valid2 < cfg.min_correspondences),
+    )
+    state = _State(
+        x=x0, pr=_project_pair(pair, x0, cfg), tau=jnp.asarray(cfg.max_correspondence_distance, dtype),
+        seen=jnp.broadcast_to(x0, (_CYCLE, 3)), it=jnp.asarray(0, jnp.int32), done=pair.empty,
+    )
+    return pair, state
 
-    def project(x):
-        return _project(x, p2, n1, full, scan1.angle_min, scan1.angle_increment, cfg.window)
 
-    def assoc(pr, tau):
-        return _associate_at(pr, tau, v2, points, lines3, n1, full, cfg)
+def _project_pair(pair: _Pair, x, cfg: PLICPConfig) -> _Projection:
+    n1 = pair.lines3.shape[0]
+    return _project(x, pair.p2, n1, pair.full, pair.angle_min, pair.angle_increment, cfg.window)
 
-    def cond(state):
-        _, _, _, _, it, done = state
-        return (it < cfg.max_iterations) & ~done
 
-    def body(state):
-        x, pr, tau, seen, it, _ = state
-        a = jax.lax.stop_gradient(assoc(pr, tau))
-        sigma = jnp.maximum(a.rms, sig_min)
-        w = a.inl.astype(dtype)
-        if cfg.loss is not None:
-            w = w * cfg.loss.weight(a.r / sigma)
-        L = _moment_factor(p2, a, w) / sigma
-        sol = optx.least_squares(
-            _moment_residuals, cfg.solver, x, args=(L, x0, inv_prior), max_steps=cfg.max_solver_steps, throw=False
-        )
-        ok = (a.count >= cfg.min_correspondences) & jnp.all(jnp.isfinite(sol.value))
-        x_new = jnp.where(ok, sol.value, x)
-        x_new = x_new.at[2].set(geometry.wrap_angle(x_new[2]))
-        tau_new = jnp.clip(3.0 * a.rms, cfg.min_threshold, cfg.max_correspondence_distance).astype(dtype)
-        # converged when the pose is back (within tolerance) at this one or one of the _CYCLE before it:
-        # ties between neighbouring reference lines can make the association cycle for ever
-        d = jnp.abs(x_new[None, :] - seen)
-        d = jnp.maximum(jnp.max(d[:, :2], axis=1), jnp.abs(geometry.wrap_angle(d[:, 2])))
-        small = jnp.min(d) < cfg.tolerance
-        seen = jnp.concatenate([x_new[None, :], seen[:-1]], axis=0)
-        # the next projection is computed here, so that it enters the next association as data
-        return x_new, project(x_new), tau_new, seen, it + 1, small | ~ok
+def _assoc_pair(pair: _Pair, pr: _Projection, tau, cfg: PLICPConfig) -> _Association:
+    return _associate_at(pr, tau, pair.v2, pair.points, pair.lines3, pair.lines3.shape[0], pair.full, cfg)
 
-    tau0 = jnp.asarray(cfg.max_correspondence_distance, dtype)
-    seen0 = jnp.broadcast_to(x0, (_CYCLE, 3))
-    state0 = (x0, project(x0), tau0, seen0, jnp.asarray(0, jnp.int32), empty)
-    x, pr, tau, _, steps, done = jax.lax.while_loop(cond, body, state0)
-    x = jax.lax.stop_gradient(x)
-    a = assoc(jax.lax.stop_gradient(pr), tau)
+
+def _finished(state: _State, cfg: PLICPConfig) -> Bool[Array, ""]:
+    return (state.it >= cfg.max_iterations) | state.done
+
+
+def _round(pair: _Pair, state: _State, cfg: PLICPConfig) -> _State:
+    """One re-association round: associate at the carried projection, solve the pose, project it."""
+    dtype = state.x.dtype
+    x = state.x
+    a = jax.lax.stop_gradient(_assoc_pair(pair, state.pr, state.tau, cfg))
+    sigma = jnp.maximum(a.rms, cfg.min_threshold / 3.0)
+    w = a.inl.astype(dtype)
+    if cfg.loss is not None:
+        w = w * cfg.loss.weight(a.r / sigma)
+    L = _moment_factor(pair.p2, a, w) / sigma
+    sol = optx.least_squares(
+        _moment_residuals, cfg.solver, x, args=(L, pair.x0, _inv_prior(cfg, dtype)), max_steps=cfg.max_solver_steps,
+        throw=False,
+    )
+    ok = (a.count >= cfg.min_correspondences) & jnp.all(jnp.isfinite(sol.value))
+    x_new = jnp.where(ok, sol.value, x)
+    x_new = x_new.at[2].set(geometry.wrap_angle(x_new[2]))
+    tau_new = jnp.clip(3.0 * a.rms, cfg.min_threshold, cfg.max_correspondence_distance).astype(dtype)
+    # converged when the pose is back (within tolerance) at this one or one of the _CYCLE before it:
+    # ties between neighbouring reference lines can make the association cycle for ever
+    d = jnp.abs(x_new[None, :] - state.seen)
+    d = jnp.maximum(jnp.max(d[:, :2], axis=1), jnp.abs(geometry.wrap_angle(d[:, 2])))
+    small = jnp.min(d) < cfg.tolerance
+    seen = jnp.concatenate([x_new[None, :], state.seen[:-1]], axis=0)
+    # the next projection is computed here, so that it enters the next association as data
+    return _State(x=x_new, pr=_project_pair(pair, x_new, cfg), tau=tau_new, seen=seen, it=state.it + 1, done=small | ~ok)
+
+
+def _finish(scan1: LaserScan, scan2: LaserScan, pair: _Pair, state: _State, cfg: PLICPConfig) -> RegistrationResult2D:
+    """Final association, degeneracy test, remapping, covariance and result code of a match."""
+    dtype = state.x.dtype
+    x0, p2 = pair.x0, pair.p2
+    x = jax.lax.stop_gradient(state.x)
+    a = _assoc_pair(pair, jax.lax.stop_gradient(state.pr), state.tau, cfg)
     m = a.count
-    fail = empty | (m < cfg.min_correspondences)
+    fail = pair.empty | (m < cfg.min_correspondences)
+    sig_min = cfg.min_threshold / 3.0
     # degeneracy: information of the scene's structure, judged with wide-window normals (noise in
     # short-window normals fakes information along a corridor's axis)
     rad2 = jnp.sum(jnp.where(a.inl, _dot(p2, p2), 0.0)) / jnp.maximum(m, 1.0)
     S = jnp.asarray([1.0, 1.0, 0.0], dtype) + jnp.asarray([0.0, 0.0, 1.0], dtype) * jnp.sqrt(jnp.maximum(rad2, 1e-6))
-    wide3 = _wide_normals(scan1, full, cfg.degeneracy_window)[a.j]
+    wide3 = _wide_normals(scan1, pair.full, cfg.degeneracy_window)[a.j]
     nw = jnp.where(a.inl[:, None], wide3, 0.0)
     c_, s_ = jnp.cos(x[2]), jnp.sin(x[2])
     dq = jnp.stack([-s_ * p2[:, 0] - c_ * p2[:, 1], c_ * p2[:, 0] - s_ * p2[:, 1]], axis=-1)
@@ -808,14 +966,15 @@ def plicp(
         x = x + (null / S) * jnp.sum(null * S * dx0)
         x = x.at[2].set(geometry.wrap_angle(x[2]))
     cov, H, _ = _censi_covariance(
-        x, scan1, scan2, lines, a, inv_prior, jnp.maximum(a.rms, sig_min), sig_min * sig_min, null / S, cfg.max_variance,
-        cfg.range_noise,
+        x, scan1, scan2, pair.lines, a, _inv_prior(cfg, dtype), jnp.maximum(a.rms, sig_min), sig_min * sig_min, null / S,
+        cfg.max_variance, cfg.range_noise,
     )
     eye = jnp.eye(3, dtype=dtype)
     cov = jnp.where(fail, jnp.where(eye > 0, jnp.inf, 0.0), cov)
     x = jnp.where(fail, x0, x)
+    done = state.done
     result = RESULTS.where(
-        empty,
+        pair.empty,
         RESULTS.empty_input,
         RESULTS.where(
             fail,
@@ -823,15 +982,16 @@ def plicp(
             RESULTS.where(degenerate, RESULTS.degenerate, RESULTS.where(done, RESULTS.success, RESULTS.max_steps)),
         ),
     )
-    paired = v2 & a.found
+    paired = pair.v2 & a.found
     hd = jnp.sqrt(jnp.max(jnp.where(paired, a.d2, 0.0)))
+    n_valid2 = jnp.sum(pair.v2.astype(dtype))
     return RegistrationResult2D(
         T=geometry.se2(x[0], x[1], x[2]),
         fitness=jnp.where(fail, 0.0, m / jnp.maximum(n_valid2, 1.0)).astype(dtype),
         inlier_rmse=jnp.where(fail, 0.0, a.rms).astype(dtype),
         covariance=cov,
-        hausdorff=jnp.where(empty, jnp.inf, hd).astype(dtype),
+        hausdorff=jnp.where(pair.empty, jnp.inf, hd).astype(dtype),
         converged=done & ~fail,
         result=result,
-        steps=steps,
+        steps=state.it,
     )
