@@ -70,6 +70,7 @@ threshold); the projective data association of KinectFusion (Newcombe et al., IS
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -85,6 +86,7 @@ from .._fastmath import atan2 as _atan2
 from .._smallops import dot as _dot
 from ..losses import AbstractLoss, HuberLoss
 from ..errors import InputError
+from ..kernels._fusion import fusion_barrier
 from ..scan import LaserScan
 from ._result import RESULTS, RegistrationResult2D
 
@@ -413,8 +415,9 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: b
 
     The moments are accumulated about p_i over the (n, 2h + 1) window of static shifts of the scan
     (one padded copy, contiguous slices: no gather), S = Σ w d dᵀ − (Σ w d)(Σ w d)ᵀ / Σ w with
-    d = q_k − p_i: O(n h) elementwise work, reduced over the window (reductions, whose results XLA
-    materialises, rather than a chain of adds it would refit inside every later gather).
+    d = q_k − p_i: O(n h) elementwise work, summed column by column of the window into (6, n)
+    moments that are materialised (a fusion barrier: XLA would otherwise refit the sums inside every
+    later gather).
 
     Args:
         scan: the reference scan (a single scan).
@@ -436,13 +439,21 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: b
     gate = 0.05 + 4.0 * jnp.abs(scan.angle_increment) * r[:, None] * jnp.abs(jnp.arange(-h, h + 1, dtype=r.dtype))
     valid = scan.valid
     w = ((win[..., 3] > 0.5) & valid[:, None] & (dx * dx + dy * dy <= gate * gate)).astype(r.dtype)
-    # reductions over the window: their results are materialised (never refitted inside a gather)
-    terms = jnp.stack([w, w * dx, w * dy, w * dx * dx, w * dy * dy, w * dx * dy])  # (6, n, 2h + 1)
+    def terms(k):  # (6, n): the moment terms of window column k
+        wk, xk, yk = w[:, k], dx[:, k], dy[:, k]
+        return jnp.stack([wk, wk * xk, wk * yk, wk * xk * xk, wk * yk * yk, wk * xk * yk])
+
+    def column_sum(ks):
+        return functools.reduce(lambda acc, k: acc + terms(k), ks[1:], terms(ks[0]))
+
+    # sums over the window columns, written out and materialised (a (6, n, 2h + 1) stack, sliced
+    # and reduced, took 4 passes over 1.4 MB per 8 pairs; unmaterialised, the sums would be refitted
+    # inside every later gather)
     if split_corners:  # the halves i − h … i and i … i + h, and the whole window from them
-        left, rest = jnp.sum(terms[..., : h + 1], axis=-1), jnp.sum(terms[..., h + 1 :], axis=-1)
-        mom, right = left + rest, rest + terms[..., h]
+        left, rest = fusion_barrier(column_sum(range(h + 1)), column_sum(range(h + 1, 2 * h + 1)))
+        mom, right = left + rest, rest + terms(h)
     else:
-        mom = jnp.sum(terms, axis=-1)
+        (mom,) = fusion_barrier(column_sum(range(2 * h + 1)))
     off, nrm, rss, major, spread = _tls(*mom)
     count = mom[0]
     if split_corners:
