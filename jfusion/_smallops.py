@@ -7,6 +7,8 @@ neighbours instead (measured 4× on the colour-ICP residuals, see ``../shared/PE
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from jaxtyping import Array, Float
 
 
@@ -24,3 +26,15 @@ def dot(a: Float[Array, "*batch k"], b: Float[Array, "*batch k"]) -> Float[Array
 def matmul(a: Float[Array, "*batch m k"], b: Float[Array, "*batch k n"]) -> Float[Array, "*batch m n"]:
     """(a b)_ij = Σ_k a_ik b_kj over leading batch axes, as a broadcast multiply and sum."""
     return (a[..., :, :, None] * b[..., None, :, :]).sum(axis=-2)
+
+
+def gram(cols: Sequence[Float[Array, " n"]], w: Float[Array, " n"] | None = None) -> Float[Array, "k k"]:
+    """aᵀ diag(w) a = Σ_n w_n a_n a_nᵀ of the k columns ``cols`` of a: one reduction over n per
+    distinct entry (a batched (n, k)ᵀ(n, k) ``dot`` under ``vmap`` is a library call per item on
+    XLA CPU)."""
+    import jax.numpy as jnp
+
+    k = len(cols)
+    wc = cols if w is None else [c * w for c in cols]
+    upper = {(i, j): jnp.sum(wc[i] * cols[j]) for i in range(k) for j in range(i, k)}
+    return jnp.stack([jnp.stack([upper[min(i, j), max(i, j)] for j in range(k)]) for i in range(k)])

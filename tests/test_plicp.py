@@ -391,6 +391,13 @@ def test_bad_arguments_raise_typed_errors():
         PLICPConfig(min_correspondences=2)
     with pytest.raises(InputError, match="method"):
         match_scans(a, a, method="ndt")
+    # a reference scan no wider than the line windows (degeneracy_window 15): typed, not a shape
+    # error from inside the window padding
+    short = SensorProfile(**{**SICK_1CM.__dict__, "n_beams": 12}).scan(np.full(12, 2.0))
+    with pytest.raises(InputError, match="too few for line windows"):
+        plicp(short, short)
+    with pytest.raises(InputError, match="too few for line windows"):
+        plicp_batch(stack([short]), stack([short]))
 
 
 # ---------------------------------------------------------------- scipy cKDTree reference
@@ -562,7 +569,7 @@ def test_closed_form_line_jacobians_match_autodiff(split):
     if split:
         full = reference_lines(a, normal_window=h, split_corners=False)
         assert np.sum(np.asarray(lines.weights).sum(-1) < np.asarray(full.weights).sum(-1)) > 0
-    dphi, dcn = _line_jacobians(a, lines, _full_circle(a.ranges.shape[0], a.angle_increment))
+    dphi, dcn = (np.stack(c, axis=1) for c in _line_jacobians(a, lines, _full_circle(a.ranges.shape[0], a.angle_increment)))
 
     def fit(ranges):
         L = reference_lines(_with_ranges(a, ranges), normal_window=h, split_corners=split)

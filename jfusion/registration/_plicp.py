@@ -84,6 +84,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .. import geometry
 from .._fastmath import atan2 as _atan2
 from .._smallops import dot as _dot
+from .._smallops import gram as _gram
 from ..losses import AbstractLoss, HuberLoss
 from ..errors import InputError
 from ..kernels._fusion import fusion_barrier
@@ -269,89 +270,101 @@ def _full_circle(n: int, inc) -> Bool[Array, ""]:
     return jnp.abs(inc) * n >= 2.0 * math.pi - 0.5 * jnp.abs(inc)
 
 
-def _shift_rows(v, full, o: int):
-    """Rows moved by o (out[i] = v[i − o]): wrapped on full circles, else zero-filled."""
-    if o == 0:
-        return v
-    rolled = jnp.roll(v, o, axis=0)
-    zeros = jnp.zeros((abs(o),) + v.shape[1:], v.dtype)
-    shifted = jnp.concatenate([zeros, v[:-o]], axis=0) if o > 0 else jnp.concatenate([v[-o:], zeros], axis=0)
-    return jnp.where(full, rolled, shifted)
-
-
 def _line_jacobians(scan: LaserScan, lines: ReferenceLines, full):
     """Derivatives of every reference line with respect to the ranges of its window (n, 2h+1).
 
     For the line of beam i (weights w_k, W = Σ w_k, centred points e_k = q_k − c, q_k = z_k u_k,
     a = 2 S_xy, b = S_xx − S_yy): ∂φ/∂z_k = ½ (b ∂a − a ∂b)/(a² + b²) with ∂a = 2 w_k (e_x u_y +
     e_y u_x), ∂b = 2 w_k (e_x u_x − e_y u_y) (the centroid terms cancel since Σ w e = 0), and
-    n·∂c/∂z_k = w_k (n·u_k)/W. Returns (∂φ/∂z, n·∂c/∂z).
+    n·∂c/∂z_k = w_k (n·u_k)/W. Returns (∂φ/∂z, n·∂c/∂z), each as the 2h + 1 (n,) columns of the
+    window (column k: the beams i + k − h).
     """
-    h = lines.weights.shape[1] // 2
-    win = _windows(_beam_table(scan), full, h)
-    cnt = jnp.maximum(jnp.sum(lines.weights, axis=-1), 1.0)
-    u, w = win[..., 1:3], lines.weights  # (n, K, 2), (n, K)
-    e = win[..., 0:1] * u - lines.centres[:, None, :]
-    sxx = jnp.sum(w * e[..., 0] ** 2, axis=1)
-    syy = jnp.sum(w * e[..., 1] ** 2, axis=1)
-    sxy = jnp.sum(w * e[..., 0] * e[..., 1], axis=1)
+    k_win = lines.weights.shape[1]
+    h, n = k_win // 2, scan.ranges.shape[0]
+    r, ux, uy, _ = _padded_beams(scan, full, h)
+    cx, cy = lines.centres[:, 0], lines.centres[:, 1]
+    (wt,) = fusion_barrier(lines.weights.T)  # (2h + 1, n): contiguous columns
+    # column k of the window: (w_k, e_k, u_k) as (n,) vectors (contiguous slices; an (n, 2h + 1)
+    # window table with reductions over its short rows took 2.5x longer)
+    cols = [
+        (wt[k], r[k : k + n] * ux[k : k + n] - cx, r[k : k + n] * uy[k : k + n] - cy, ux[k : k + n], uy[k : k + n])
+        for k in range(k_win)
+    ]
+
+    def total(f):
+        return functools.reduce(jnp.add, [f(*c) for c in cols])
+
+    cnt, sxx, syy, sxy = fusion_barrier(
+        jnp.maximum(total(lambda w, ex, ey, ux, uy: w), 1.0), total(lambda w, ex, ey, ux, uy: w * ex * ex),
+        total(lambda w, ex, ey, ux, uy: w * ey * ey), total(lambda w, ex, ey, ux, uy: w * ex * ey),
+    )
     a, b = 2.0 * sxy, sxx - syy
     rho2 = a * a + b * b
     spread = rho2 > 0
-    da = 2.0 * w * (e[..., 0] * u[..., 1] + e[..., 1] * u[..., 0])
-    db = 2.0 * w * (e[..., 0] * u[..., 0] - e[..., 1] * u[..., 1])
     inv = jnp.where(spread, 0.5 / jnp.where(spread, rho2, 1.0), 0.0)
-    dphi = (b[:, None] * da - a[:, None] * db) * inv[:, None]
-    dcn = w * _dot(lines.normals[:, None, :], u) / cnt[:, None]
+    nx, ny = lines.normals[:, 0], lines.normals[:, 1]
+    dphi = [2.0 * w * (b * (ex * uy + ey * ux) - a * (ex * ux - ey * uy)) * inv for w, ex, ey, ux, uy in cols]
+    dcn = [w * (nx * ux + ny * uy) / cnt for w, ex, ey, ux, uy in cols]
     return dphi, dcn
 
 
-def _beam_table(scan: LaserScan) -> Float[Array, "n 4"]:
-    """Per beam [range (0 when invalid), cos θ, sin θ, valid] — gathered in one piece."""
+def _beams(scan: LaserScan):
+    """Per beam (range, 0 when invalid; cos θ; sin θ; valid as 0/1): four (n,) vectors."""
     th = scan.angles()
     r = jnp.where(scan.valid, scan.ranges, 0.0)
-    return jnp.stack([r, jnp.cos(th), jnp.sin(th), scan.valid.astype(r.dtype)], axis=-1)
+    return r, jnp.cos(th), jnp.sin(th), scan.valid.astype(r.dtype)
 
 
-def _shifted(tab, full, h: int):
-    """(n + 2h, c) table padded by h rows each side: wrapped on full circles, else zero rows."""
-    zeros = jnp.zeros((h, tab.shape[1]), tab.dtype)
-    wrapped = jnp.concatenate([tab[-h:], tab, tab[:h]], axis=0)
-    return jnp.where(full, wrapped, jnp.concatenate([zeros, tab, zeros], axis=0))
+def _padded(v, full, h: int):
+    """(n + 2h,) vector padded by h entries each side: wrapped on full circles, else zeros."""
+    zeros = jnp.zeros((h,), v.dtype)
+    return jnp.where(full, jnp.concatenate([v[-h:], v, v[:h]]), jnp.concatenate([zeros, v, zeros]))
 
 
-def _windows(tab, full, h: int):
-    """(n, 2h + 1, c): row i holds the table rows i − h … i + h (wrapped on full circles, else zero)."""
-    n = tab.shape[0]
-    pad = _shifted(tab, full, h)
-    return jnp.stack([pad[k : k + n] for k in range(2 * h + 1)], axis=1)
+def _padded_beams(scan: LaserScan, full, h: int):
+    """:func:`_beams` padded by h beams each side (:func:`_padded`) and materialised: window
+    column k of beam i is entry i + k of each, a contiguous slice (strided reads of an (n, 4)
+    table did not vectorise on XLA CPU: the line fits took 2.4x longer)."""
+    return fusion_barrier(*(_padded(v, full, h) for v in _beams(scan)))
 
 
-def _window_moments(scan: LaserScan, full, h: int) -> Float[Array, "6 n"]:
+def _window_columns(scan: LaserScan, full, h: int):
+    """The windows i − h … i + h of every beam, by columns: p_i = (px, py), d_k = q_{i+k−h} − p_i
+    as lists of 2h + 1 (n,) vectors, and the gate weights w_k (rows of a materialised (2h + 1, n)
+    array: each moment sum would otherwise recompute them): w_k = 1 when beam i + k − h is valid
+    and |d_k| ≤ 0.05 m + 4 r_i |Δθ| |k − h| (beam i valid)."""
+    n = scan.ranges.shape[0]
+    r, ux, uy, ok = _padded_beams(scan, full, h)
+    qx, qy = r * ux, r * uy
+    px, py = qx[h : h + n], qy[h : h + n]
+    c4r = 4.0 * jnp.abs(scan.angle_increment) * r[h : h + n]
+    dx = [qx[k : k + n] - px for k in range(2 * h + 1)]
+    dy = [qy[k : k + n] - py for k in range(2 * h + 1)]
+    (w,) = fusion_barrier(jnp.stack([
+        ((ok[k : k + n] > 0.5) & scan.valid & (dx[k] * dx[k] + dy[k] * dy[k] <= (0.05 + c4r * abs(k - h)) ** 2)).astype(r.dtype)
+        for k in range(2 * h + 1)
+    ]))  # fmt: skip
+    return px, py, dx, dy, w
+
+
+def _column_sums(dx, dy, w, ks):
+    """The six gated moment sums [Σ w, Σ w dx, Σ w dy, Σ w dx², Σ w dy², Σ w dx dy] over window
+    columns ks (of :func:`_window_columns`)."""
+    terms = [(w[k], w[k] * dx[k], w[k] * dy[k], w[k] * dx[k] ** 2, w[k] * dy[k] ** 2, w[k] * dx[k] * dy[k]) for k in ks]
+    return [functools.reduce(jnp.add, t) for t in zip(*terms)]
+
+
+def _window_moments(scan: LaserScan, full, h: int) -> tuple[Float[Array, " n"], ...]:
     """The gated moment sums of :func:`reference_lines` over ``h`` beams each side, about p_i:
     [Σ w, Σ w dx, Σ w dy, Σ w dx², Σ w dy², Σ w dx dy] with d_k = q_{i+k} − p_i.
 
-    Each sum is a chain of 2h + 1 shifted slices of one padded copy of the scan: elementwise work
-    along the scan that XLA vectorises (the reductions over an (n, 2h + 1) window table cost ~2×
-    more at h = 15). The chains are written into one (6, n) buffer, which XLA materialises (it
-    would otherwise refit them inside every consumer: a concatenate or gather)."""
-    n = scan.ranges.shape[0]
-    pad = _shifted(_beam_table(scan), full, h)
-    qx, qy, ok_k = pad[:, 0] * pad[:, 1], pad[:, 0] * pad[:, 2], pad[:, 3] > 0.5
-    r, valid = pad[h : h + n, 0], scan.valid
-    px, py = qx[h : h + n], qy[h : h + n]
-    c4r = 4.0 * jnp.abs(scan.angle_increment) * r
-    sums = [jnp.zeros_like(r)] * 6
-    for k in range(2 * h + 1):
-        dx, dy = qx[k : k + n] - px, qy[k : k + n] - py
-        g = 0.05 + c4r * abs(k - h)
-        w = (ok_k[k : k + n] & valid & (dx * dx + dy * dy <= g * g)).astype(r.dtype)
-        terms = (w, w * dx, w * dy, w * dx * dx, w * dy * dy, w * dx * dy)
-        sums = [a + t for a, t in zip(sums, terms)]
-    buf = jnp.zeros((6, n), r.dtype)
-    for j, v in enumerate(sums):
-        buf = buf.at[j].set(v)
-    return buf
+    Each sum is a chain of 2h + 1 contiguous slices along the scan, elementwise work that XLA
+    vectorises (reductions over the short rows of an (n, 2h + 1) window table cost ~2× more at
+    h = 15). The six chains are materialised together, one pass through a fusion barrier (XLA
+    would otherwise refit them inside every consumer; written into one (6, n) buffer they took
+    1.3x longer)."""
+    _, _, dx, dy, w = _window_columns(scan, full, h)
+    return fusion_barrier(*_column_sums(dx, dy, w, range(2 * h + 1)))
 
 
 def _wide_normals(scan: LaserScan, full, h: int) -> Float[Array, "n 2"]:
@@ -413,11 +426,9 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: b
     squares at 1 %: F(h, h − 1), 15.5 at h = 5), the half's line is used: an edge-preserving
     choice (Kuwahara-style) that on straight walls keeps the full window.
 
-    The moments are accumulated about p_i over the (n, 2h + 1) window of static shifts of the scan
-    (one padded copy, contiguous slices: no gather), S = Σ w d dᵀ − (Σ w d)(Σ w d)ᵀ / Σ w with
-    d = q_k − p_i: O(n h) elementwise work, summed column by column of the window into (6, n)
-    moments that are materialised (a fusion barrier: XLA would otherwise refit the sums inside every
-    later gather).
+    The moments are accumulated about p_i over the 2h + 1 columns of the window (contiguous
+    slices of one padded copy of the scan: no gather), S = Σ w d dᵀ − (Σ w d)(Σ w d)ᵀ / Σ w with
+    d = q_k − p_i: O(n h) elementwise work (:func:`_window_columns`).
 
     Args:
         scan: the reference scan (a single scan).
@@ -430,36 +441,27 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: b
     n = scan.ranges.shape[0]
     h = normal_window
     full = _full_circle(n, scan.angle_increment)
-    win = _windows(_beam_table(scan), full, h)  # (n, 2h + 1, 4)
-    r = win[:, h, 0]
-    q = win[..., 0:1] * win[..., 1:3]
-    p = q[:, h]
-    d = q - p[:, None, :]
-    dx, dy = d[..., 0], d[..., 1]
-    gate = 0.05 + 4.0 * jnp.abs(scan.angle_increment) * r[:, None] * jnp.abs(jnp.arange(-h, h + 1, dtype=r.dtype))
-    valid = scan.valid
-    w = ((win[..., 3] > 0.5) & valid[:, None] & (dx * dx + dy * dy <= gate * gate)).astype(r.dtype)
-    def terms(k):  # (6, n): the moment terms of window column k
-        wk, xk, yk = w[:, k], dx[:, k], dy[:, k]
-        return jnp.stack([wk, wk * xk, wk * yk, wk * xk * xk, wk * yk * yk, wk * xk * yk])
+    px, py, dx, dy, w = _window_columns(scan, full, h)
 
     def column_sum(ks):
-        return functools.reduce(lambda acc, k: acc + terms(k), ks[1:], terms(ks[0]))
+        return _column_sums(dx, dy, w, ks)
 
-    # sums over the window columns, written out and materialised (a (6, n, 2h + 1) stack, sliced
-    # and reduced, took 4 passes over 1.4 MB per 8 pairs; unmaterialised, the sums would be refitted
-    # inside every later gather)
+    # the sums, written out over the columns and materialised together (separate outputs of one
+    # pass: as a (6, n, 2h + 1) stack reduced over its short axis, or a (6, n) buffer, they took
+    # longer; unmaterialised, they would be refitted inside every later gather)
     if split_corners:  # the halves i − h … i and i … i + h, and the whole window from them
-        left, rest = fusion_barrier(column_sum(range(h + 1)), column_sum(range(h + 1, 2 * h + 1)))
-        mom, right = left + rest, rest + terms(h)
+        sums = fusion_barrier(*column_sum(range(h + 1)), *column_sum(range(h + 1, 2 * h + 1)))
+        left, rest = jnp.stack(sums[:6]), jnp.stack(sums[6:])
+        mom, right = left + rest, rest + jnp.stack(column_sum([h]))
     else:
-        (mom,) = fusion_barrier(column_sum(range(2 * h + 1)))
+        mom = jnp.stack(fusion_barrier(*column_sum(range(2 * h + 1))))
+    w, p = w.T, jnp.stack([px, py], axis=-1)
     off, nrm, rss, major, spread = _tls(*mom)
     count = mom[0]
     if split_corners:
         off_l, nrm_l, rss_l, major_l, spread_l = _tls(*left)
         off_r, nrm_r, rss_r, major_r, spread_r = _tls(*right)
-        big = jnp.finfo(r.dtype).max
+        big = jnp.finfo(px.dtype).max
 
         def mean_square(rss_h, n_h, spread_h):
             return jnp.where((n_h >= 3) & spread_h, rss_h / jnp.maximum(n_h - 2.0, 1.0), big)
@@ -478,7 +480,7 @@ def reference_lines(scan: LaserScan, *, normal_window: int = 3, split_corners: b
         major = jnp.where(split, jnp.where(use_l, major_l, major_r), major)
         spread = jnp.where(split, jnp.where(use_l, spread_l, spread_r), spread)
         count = jnp.where(split, n_h, count)
-    ok = valid & (count >= 2) & spread
+    ok = scan.valid & (count >= 2) & spread
     return ReferenceLines(points=p, centres=p + off, normals=nrm, ok=ok, weights=w, extent=major)
 
 
@@ -606,29 +608,33 @@ def _censi_covariance(
     """
     dtype = x.dtype
     c, s = jnp.cos(x[2]), jnp.sin(x[2])
-    tab2 = _beam_table(scan2)
-    z2, u2 = tab2[:, 0], tab2[:, 1:3]
+    z2, u2x, u2y, _ = _beams(scan2)
     n1 = scan1.ranges.shape[0]
     h = lines.weights.shape[1] // 2
     full = _full_circle(n1, scan1.angle_increment)
     dphi, dcn = _line_jacobians(scan1, lines, full)
     if range_noise is None:
         v1 = v2 = None
-        vw = 1.0
+        vw = [1.0] * (2 * h + 1)
     else:
         def rel_var(z):
             return jnp.maximum(1.0, (range_noise[1] / range_noise[0]) * z) ** 2
 
         v1 = rel_var(jnp.where(scan1.valid, scan1.ranges, 0.0).astype(dtype))
         v2 = rel_var(z2)
-        vw = _windows(v1[:, None], full, h)[..., 0]  # (n1, 2h + 1): v of each line's beams
+        vpad = _padded(v1, full, h)
+        vw = [vpad[k : k + n1] for k in range(2 * h + 1)]  # v of each line's beams, by window column
+
+    def total(f):  # Σ_k f(v_k, ∂φ_k, n·∂c_k) over the window columns
+        return functools.reduce(jnp.add, [f(v, p, q) for v, p, q in zip(vw, dphi, dcn)])
+
     # per reference beam [c, extent, Σ_k v ∂φ², Σ_k v ∂φ n·∂c, Σ_k v (n·∂c)²], gathered once per point
     per_line = jnp.stack(
         [lines.centres[:, 0], lines.centres[:, 1], lines.extent,
-         jnp.sum(vw * dphi * dphi, -1), jnp.sum(vw * dphi * dcn, -1), jnp.sum(vw * dcn * dcn, -1)], axis=-1,
+         total(lambda v, p, q: v * p * p), total(lambda v, p, q: v * p * q), total(lambda v, p, q: v * q * q)], axis=-1,
     )  # fmt: skip
     row = per_line[a.j]
-    p2 = z2[:, None] * u2
+    p2 = jnp.stack([z2 * u2x, z2 * u2y], axis=-1)
     q = jnp.stack([c * p2[:, 0] - s * p2[:, 1] + x[0], s * p2[:, 0] + c * p2[:, 1] + x[1]], axis=-1)
     dq = jnp.stack([-s * p2[:, 0] - c * p2[:, 1], c * p2[:, 0] - s * p2[:, 1]], axis=-1)
     J = jnp.concatenate([a.nrm, _dot(a.nrm, dq)[:, None]], axis=-1)
@@ -640,23 +646,30 @@ def _censi_covariance(
     alpha = _dot(tng, q - row[:, 0:2]) * w
     # Σ_k g1_jk² with g1_jk = α_j ∂φ_k − w_j n·∂c_k (the reference beams of residual j's line)
     g1sq = alpha * alpha * row[:, 3] - 2.0 * alpha * w * row[:, 4] + w * w * row[:, 5]
-    g2 = _dot(a.nrm, jnp.stack([c * u2[:, 0] - s * u2[:, 1], s * u2[:, 0] + c * u2[:, 1]], axis=-1)) * w
+    g2 = _dot(a.nrm, jnp.stack([c * u2x - s * u2y, s * u2x + c * u2y], axis=-1)) * w
     rw = a.r * w
-    H = J.T @ J
+    H = _gram([J[:, i] for i in range(3)])
     # B_l = Σ_j J_jᵀ g_jl over the residuals whose line uses beam l: sum J α and J per line first
-    # (one segment sum), then spread them over the line's beams by 2h + 1 static shifts
+    # (one segment sum), then spread them over the line's beams (static pads of its window columns)
     PQ = jax.ops.segment_sum(jnp.concatenate([J * alpha[:, None], J * w[:, None]], axis=-1), a.j, num_segments=n1)
-    Pj, Qj = PQ[:, :3], PQ[:, 3:]
-    B1 = jnp.zeros((n1, 3), dtype)
-    for k in range(2 * h + 1):
-        contrib = Pj * dphi[:, k : k + 1] - Qj * dcn[:, k : k + 1]  # to beam j + (k − h)
-        B1 = B1 + _shift_rows(contrib, full, k - h)
-    B2 = J * g2[:, None]
+    (PQ,) = fusion_barrier(PQ.T)  # (6, n1): contiguous rows
+
+    def spread(c):  # component c of B1: column k of line i goes to beam i + k − h
+        # entry i + k of an (n1 + 2h) accumulator, whose h entries beyond each end wrap around on
+        # full circles and fall off open scans (static zero pads: one pass, no slices of slices)
+        acc = functools.reduce(jnp.add, [
+            jnp.pad(PQ[c] * dphi[k] - PQ[3 + c] * dcn[k], (k, 2 * h - k)) for k in range(2 * h + 1)
+        ])  # fmt: skip
+        wrap = jnp.pad(acc[n1 + h :], (0, n1 - h)) + jnp.pad(acc[:h], (n1 - h, 0))
+        return acc[h : h + n1] + jnp.where(full, wrap, 0.0)
+
+    B1 = fusion_barrier(*(spread(c) for c in range(3)))
+    B2 = [J[:, i] * g2 for i in range(3)]
     if range_noise is None:
-        mid = B1.T @ B1 + B2.T @ B2
+        mid = _gram(B1) + _gram(B2)
         gnorm = jnp.sum(g1sq) + jnp.sum(g2 * g2)
     else:
-        mid = (B1 * v1[:, None]).T @ B1 + (B2 * v2[:, None]).T @ B2
+        mid = _gram(B1, v1) + _gram(B2, v2)
         gnorm = jnp.sum(g1sq) + jnp.sum(v2 * g2 * g2)
     sigma2 = jnp.sum(rw * rw) / jnp.maximum(gnorm, 1e-12) * m / jnp.maximum(m - 3.0, 1.0)
     # Noise in the reference normals adds spurious information E[δφ²] j_t j_tᵀ along each line's
@@ -666,7 +679,7 @@ def _censi_covariance(
     jt = jnp.concatenate([tng, _dot(tng, dq)[:, None]], axis=-1) * w[:, None]
     # σ_φ² of each line: σ_z²/extent (its TLS fit), or σ_z² Σ_k v_k ∂φ_k² with unequal noise
     var_phi = sig_z2 / jnp.maximum(row[:, 2], 1e-12) if range_noise is None else sig_z2 * row[:, 3]
-    Hc = H - (jt * var_phi[:, None]).T @ jt
+    Hc = H - _gram([jt[:, i] for i in range(3)], var_phi)
     lam_c, V_c = jnp.linalg.eigh(Hc)
     Hc = (V_c * jnp.maximum(lam_c, 0.0)[None, :]) @ V_c.T
     # a flagged unobservable direction d (zero vector otherwise) keeps no information at all
@@ -723,7 +736,8 @@ def plicp(
         ``init`` and the covariance has an infinite diagonal; nothing is ever NaN.
 
     Raises:
-        InputError: not LaserScans, batched scans (vmap instead), or ``init`` not an SE2.
+        InputError: not LaserScans, batched scans (vmap instead), ``init`` not an SE2, or a
+            reference scan with no more beams than a line window's half-width.
 
     Example:
         >>> res = plicp(scan_a, scan_b, init=geometry.se2(0.1, 0.0, 0.0))   # doctest: +SKIP
@@ -739,6 +753,7 @@ def plicp(
         )
     if init is not None and not isinstance(init, geometry.SE2):
         raise InputError(f"init: expected a jaxlie SE2 (T_1_2), got {type(init).__name__}")
+    _check_beams(scan1, cfg)
     dtype = jnp.result_type(scan1.ranges.dtype, scan2.ranges.dtype)
     x0 = jnp.zeros(3, dtype) if init is None else geometry.se2_xytheta(init).astype(dtype)
     pair, state0 = _setup(scan1, scan2, x0, cfg)
@@ -777,7 +792,8 @@ def plicp_batch(
         :class:`RegistrationResult2D` with a leading batch axis B.
 
     Raises:
-        InputError: not LaserScans, unbatched or empty batches, a bad ``init`` or ``lanes``.
+        InputError: not LaserScans, unbatched or empty batches, a bad ``init`` or ``lanes``, or
+            reference scans with no more beams than a line window's half-width.
     """
     cfg = _check_config(config)
     if not isinstance(scans1, LaserScan) or not isinstance(scans2, LaserScan):
@@ -790,6 +806,7 @@ def plicp_batch(
     b = scans1.ranges.shape[0]
     if b == 0:
         raise InputError("scans1/scans2: the batch is empty")
+    _check_beams(scans1, cfg)
     dtype = jnp.result_type(scans1.ranges.dtype, scans2.ranges.dtype)
     if init is None:
         x0 = jnp.zeros((b, 3), dtype)
@@ -845,6 +862,16 @@ def _check_config(config) -> PLICPConfig:
     if not isinstance(cfg, PLICPConfig):
         raise InputError(f"config: expected a PLICPConfig, got {type(cfg).__name__}")
     return cfg
+
+
+def _check_beams(scan1: LaserScan, cfg: PLICPConfig) -> None:
+    """The line windows (``normal_window``, ``degeneracy_window`` beams each side) must fit."""
+    n1, h = scan1.ranges.shape[-1], max(cfg.normal_window, cfg.degeneracy_window)
+    if n1 <= h:
+        raise InputError(
+            f"scan1: {n1} beams, too few for line windows of {h} beams each side (normal_window "
+            f"{cfg.normal_window}, degeneracy_window {cfg.degeneracy_window}): lower them or use a denser scan"
+        )
 
 
 class _Pair(eqx.Module):
@@ -966,7 +993,7 @@ def _finish(scan1: LaserScan, scan2: LaserScan, pair: _Pair, state: _State, cfg:
     c_, s_ = jnp.cos(x[2]), jnp.sin(x[2])
     dq = jnp.stack([-s_ * p2[:, 0] - c_ * p2[:, 1], c_ * p2[:, 0] - s_ * p2[:, 1]], axis=-1)
     Jw = jnp.concatenate([nw, _dot(nw, dq)[:, None]], axis=-1) / S[None, :]
-    lam_s, V_s = jnp.linalg.eigh(Jw.T @ Jw)
+    lam_s, V_s = jnp.linalg.eigh(_gram([Jw[:, i] for i in range(3)]))
     degenerate = lam_s[0] < cfg.degeneracy_ratio * jnp.maximum(lam_s[-1], jnp.finfo(dtype).tiny)
     null = jnp.where(degenerate, V_s[:, 0], 0.0)
     # solution remapping (Zhang, Kaess & Singh, ICRA 2016): along the flagged direction the scene
