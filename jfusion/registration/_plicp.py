@@ -271,7 +271,7 @@ def _full_circle(n: int, inc) -> Bool[Array, ""]:
 
 
 def _line_jacobians(scan: LaserScan, lines: ReferenceLines, full):
-    """Derivatives of every reference line with respect to the ranges of its window (n, 2h+1).
+    """Derivatives of every reference line with respect to the ranges of its window.
 
     For the line of beam i (weights w_k, W = Σ w_k, centred points e_k = q_k − c, q_k = z_k u_k,
     a = 2 S_xy, b = S_xx − S_yy): ∂φ/∂z_k = ½ (b ∂a − a ∂b)/(a² + b²) with ∂a = 2 w_k (e_x u_y +
