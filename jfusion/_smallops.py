@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 
@@ -32,8 +33,6 @@ def gram(cols: Sequence[Float[Array, " n"]], w: Float[Array, " n"] | None = None
     """aᵀ diag(w) a = Σ_n w_n a_n a_nᵀ of the k columns ``cols`` of a: one reduction over n per
     distinct entry (a batched (n, k)ᵀ(n, k) ``dot`` under ``vmap`` is a library call per item on
     XLA CPU)."""
-    import jax.numpy as jnp
-
     k = len(cols)
     wc = cols if w is None else [c * w for c in cols]
     upper = {(i, j): jnp.sum(wc[i] * cols[j]) for i in range(k) for j in range(i, k)}

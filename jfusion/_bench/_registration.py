@@ -23,7 +23,6 @@ import numpy as np
 from . import Row, time_ms
 
 
-
 def _room() -> np.ndarray:
     P = np.array([[-4, -3], [5, -3], [5, 1], [3, 1], [3, 4], [-4, 4]], float)
     segs = [np.stack([P[i], P[(i + 1) % len(P)]]) for i in range(len(P))]
@@ -143,18 +142,15 @@ def run(*, quick: bool) -> list[Row]:
     n = 200 if quick else 1000
     n_ref = 20 if quick else 200
     rows = []
-    def fn(a, b):
-        return plicp_batch(a, b)
-
     for profile in (lidar360, URG_04LX):
         r1, r2, gt = _pairs(profile, n, 0)
         s1 = _stack(profile, r1)
         s2 = _stack(profile, r2)
         t0 = time.perf_counter()
-        jax.block_until_ready(fn(s1, s2))
+        jax.block_until_ready(plicp_batch(s1, s2))
         compile_s = time.perf_counter() - t0
-        ms = time_ms(lambda: fn(s1, s2), repeats=3 if quick else 5) / n
-        res = fn(s1, s2)
+        ms = time_ms(lambda: plicp_batch(s1, s2), repeats=3 if quick else 5) / n
+        res = plicp_batch(s1, s2)
         uc = np.asarray(res.T.unit_complex_xy)
         est = np.concatenate([uc[:, 2:4], np.arctan2(uc[:, 1], uc[:, 0])[:, None]], axis=1)
         pts1 = [_points(profile, r) for r in r1[:n_ref]]

@@ -121,11 +121,6 @@ def _plicp_config(options: dict) -> PLICPConfig:
     return cfg
 
 
-def _plicp_batch(scans1: LaserScan, scans2: LaserScan, x0, cfg: PLICPConfig) -> RegistrationResult2D:
-    # lanes refilled as matches converge: a plain vmap runs every pair for the slowest one's rounds
-    return plicp_batch(scans1, scans2, init=x0, config=cfg)
-
-
 @functools.lru_cache(maxsize=16)
 def _plicp_one_fn(static: PLICPConfig):
     def one(dynamic, scan1, scan2, x0):
@@ -210,7 +205,7 @@ def match_scans(
         cfg = _plicp_config(opts)
         if not b1:
             return _plicp_one(scan1, scan2, _init_params(init, (), dtype), cfg)
-        return _plicp_batch(scan1, scan2, _init_params(init, b1, dtype), cfg)
+        return plicp_batch(scan1, scan2, init=_init_params(init, b1, dtype), config=cfg)
     if not b1:
         add = jax.tree.map(lambda v: v[None], (scan1, scan2))
         x0 = _init_params(None if init is None else init, (), dtype)[None]
@@ -280,7 +275,7 @@ def pairwise_odometry(
             a, b = _take(scans, idx), _take(scans, idx + 1)
             x = jnp.asarray(x0[idx])
             if method == "pl-icp":
-                res = _plicp_batch(a, b, x, cfg)
+                res = plicp_batch(a, b, init=x, config=cfg)
             else:
                 res = _hausdorff_batch(a, b, x, dict(opts))
             out.append(jax.tree.map(lambda v: np.asarray(v)[: hi - lo], res))

@@ -584,9 +584,7 @@ def _moment_factor(p2, a: _Association, w):
     phi = [nx, ny, nx * p2[:, 0] + ny * p2[:, 1], ny * p2[:, 0] - nx * p2[:, 1], -a.nc]
     # the 15 distinct sums as reductions over the points (a (m, 5)ᵀ(m, 5) dot, batched under vmap,
     # took ~14 % of a URG-04LX match on XLA CPU)
-    wphi = [w * f for f in phi]
-    upper = {(i, k): jnp.sum(wphi[i] * phi[k]) for i in range(5) for k in range(i, 5)}
-    M = jnp.stack([jnp.stack([upper[min(i, k), max(i, k)] for k in range(5)]) for i in range(5)])
+    M = _gram(phi, w)
     L, d, _ = _ldl(M, 16 * jnp.finfo(M.dtype).eps)
     cols = []
     for j in range(5):

@@ -49,7 +49,8 @@ from ..losses import AbstractLoss, CauchyLoss
 from .. import geometry
 from ..errors import InputError, check_array
 from ..scan import LaserScan
-from ._odometry import SequentialOdometry, _plicp_batch, _plicp_config, _progress, _take, relative_poses
+from ._odometry import SequentialOdometry, _plicp_config, _progress, _take, relative_poses
+from ._plicp import plicp_batch
 from ._result import RESULTS
 
 __all__ = [
@@ -455,8 +456,8 @@ def find_loop_closures(
         for lo in range(0, m, size):
             idx = np.minimum(np.arange(lo, lo + size), m - 1)
             a_, b_ = _take(scans, pa_[idx]), _take(scans, pb_[idx])
-            first = _plicp_batch(a_, b_, jnp.asarray(x0[idx], scans.ranges.dtype), coarse)
-            res = _plicp_batch(a_, b_, geometry.se2_xytheta(first.T), cfg)
+            first = plicp_batch(a_, b_, init=jnp.asarray(x0[idx], scans.ranges.dtype), config=coarse)
+            res = plicp_batch(a_, b_, init=geometry.se2_xytheta(first.T), config=cfg)
             n_real = min(lo + size, m) - lo
             outs.append(jax.tree.map(lambda v: np.asarray(v)[:n_real], res))
             bar.update(n_real)
