@@ -817,12 +817,22 @@ def plicp_batch(
         lanes = 8 if jax.default_backend() == "cpu" else b
     if not (isinstance(lanes, int) and lanes >= 1):
         raise InputError(f"lanes: must be a positive int, got {lanes!r}")
-    return _refill(scans1, scans2, x0, cfg, min(lanes, b))
+    lanes = min(lanes, b)
+    # a whole number of lane groups (the last pair repeated, its copies dropped): lax.map would
+    # vmap a remainder group separately, a second copy of setup and finish (compile 11.7 -> 22.3 s
+    # for 299 SICK pairs instead of 296)
+    pad = -b % lanes
+    if pad:
+        scans1, scans2, x0 = jax.tree.map(
+            lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], pad, axis=0)]) if v.ndim else v, (scans1, scans2, x0)
+        )
+    out = _refill(scans1, scans2, x0, cfg, lanes, b)
+    return jax.tree.map(lambda v: v[:b], out) if pad else out
 
 
 @eqx.filter_jit
-def _refill(scans1: LaserScan, scans2: LaserScan, x0, cfg: PLICPConfig, lanes: int) -> RegistrationResult2D:
-    b = scans1.ranges.shape[0]
+def _refill(scans1: LaserScan, scans2: LaserScan, x0, cfg: PLICPConfig, lanes: int, b: int) -> RegistrationResult2D:
+    """The first b of the pairs (a whole number of ``lanes`` groups, the rest padding)."""
     # setup and finish in vmapped groups of ``lanes`` too: vmapped over a whole batch their window
     # tables fall out of cache (2x slower per pair for 200 URG-04LX pairs)
     pairs, states0 = jax.lax.map(lambda a: _setup(*a, cfg), (scans1, scans2, x0), batch_size=lanes)
