@@ -170,7 +170,7 @@ def test_fitness_rmse_finite(synthetic):
 
 def test_sick_pls_errors_within_predicted_covariance():
     """The 5 cm-noise SICK PLS: errors are consistent with the predicted covariance (3σ box)."""
-    s1, s2, gt, guess = pairs(SICK_PLS, 24, 3)
+    s1, s2, gt, guess = pairs(SICK_PLS, 40, 3)  # 40 pairs: the shape the fixture compiled
     res = batched(s1, s2, guess)
     err = np.asarray((gt.inverse() @ res.T).log())
     sd = np.sqrt(np.diagonal(np.asarray(res.covariance), axis1=1, axis2=2))
@@ -507,21 +507,20 @@ def test_split_corners_removes_the_pose_bias_of_blended_corner_lines():
     corners remove most of the bias (the mean error over the draws) and do not widen the spread."""
     p1, p2 = np.array([-0.406, -0.68, 0.903]), np.array([-0.479, -0.83, 1.128])
     rng = np.random.default_rng(11)
-    R = 48
+    R = 40  # the fixture's batch shape: the default config reuses its compiled `batched`
     s1 = stack([make_scan(SICK_1CM, ROOM, p1, rng) for _ in range(R)])
     s2 = stack([make_scan(SICK_1CM, ROOM, p2, rng) for _ in range(R)])
     T12 = rel(p1, p2)
     guess = jnp.asarray(np.asarray(geometry.se2_xytheta(T12))[None] + rng.normal(0.0, ODOM_NOISE, (R, 3)))
     out = {}
+    full_windows = jax.jit(jax.vmap(lambda a, b, x: plicp(a, b, init=_xy(x), config=PLICPConfig(split_corners=False))))
     for split in (False, True):
-        cfg = PLICPConfig(split_corners=split)
-        res = jax.jit(jax.vmap(lambda a, b, x: plicp(a, b, init=_xy(x), config=cfg)))(s1, s2, guess)
+        res = (batched if split else full_windows)(s1, s2, guess)
         err = np.asarray(jax.vmap(lambda t: (T12.inverse() @ t).log())(res.T))
         out[split] = (np.abs(err.mean(0)) / err.std(0), err.std(0))
     (bias_full, sd_full), (bias_split, sd_split) = out[False], out[True]
-    # measured (bias / std per x, y, θ): full windows 0.67, 1.1, 0.87; split 0.09, 0.02, 0.12
-    # measured (|mean| / std of x, y, θ over the draws): full windows 1.01, 0.94, 0.63; split 0.21,
-    # 0.04, 0.45, with 0.68, 0.83, 0.48 of the full windows' spread (the blended lines add spread too)
+    # measured (|mean| / std of x, y, θ over the 40 draws): full windows 1.04, 1.17, 0.76; split
+    # 0.33, 0.11, 0.24, with 0.85, 0.91, 0.55 of the full windows' spread (the blended lines add spread too)
     assert np.linalg.norm(bias_full) > 1.0, bias_full
     assert np.linalg.norm(bias_split) < 0.5 * np.linalg.norm(bias_full), (bias_full, bias_split)
     assert np.all(sd_split < 1.1 * sd_full), sd_split / sd_full
