@@ -823,9 +823,7 @@ def plicp_batch(
     # for 299 SICK pairs instead of 296)
     pad = -b % lanes
     if pad:
-        scans1, scans2, x0 = jax.tree.map(
-            lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], pad, axis=0)]) if v.ndim else v, (scans1, scans2, x0)
-        )
+        scans1, scans2, x0 = jax.tree.map(lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], pad, axis=0)]), (scans1, scans2, x0))
     out = _refill(scans1, scans2, x0, cfg, lanes, b)
     return jax.tree.map(lambda v: v[:b], out) if pad else out
 
