@@ -136,29 +136,55 @@ def test_covariance_consistency(synthetic):
         assert 1.45 < median < 5.0 and 1.8 < trimmed < 7.0, (median, trimmed)
 
 
-def test_range_noise_shape_makes_the_urg_covariance_consistent_in_rotation(synthetic):
+def test_range_noise_makes_the_urg_covariance_consistent(synthetic):
     """σ(r) = max(1 cm, 1 % r) in the covariance (poses unchanged): the URG-04LX's far, noisier
-    readings carry the heading, so a common σ made the rotation variance ~3× too small."""
+    readings carry the heading (a common σ made its variance ~2.5× too small), and the adaptive
+    threshold, set by the many near readings, trims them at about one of their σ (modelled as
+    truncated Gaussians). Pooled over seeds 0–2 (120 pairs, one compiled shape)."""
     profile, s1, s2, guess, res, err = synthetic
     if profile is not URG_04LX:
         pytest.skip("the heteroscedastic profile")
     cfg = PLICPConfig(range_noise=(0.01, 0.01))
-    shaped = jax.jit(jax.vmap(lambda a, b, x: plicp(a, b, init=_xy(x), config=cfg)))(s1, s2, guess)
+    shaped_fn = jax.jit(jax.vmap(lambda a, b, x: plicp(a, b, init=_xy(x), config=cfg)))
+    shaped = shaped_fn(s1, s2, guess)
     np.testing.assert_array_equal(np.asarray(shaped.T.parameters()), np.asarray(res.T.parameters()))
-    good = np.asarray(res.result) == RESULTS.success
+    runs = [(res, shaped, err)]
+    for seed in (1, 2):
+        t1, t2, gt, g = pairs(URG_04LX, 40, seed)
+        plain = batched(t1, t2, g)
+        runs.append((plain, shaped_fn(t1, t2, g), np.asarray((gt.inverse() @ plain.T).log())))
 
-    def stats(r):
-        cov = np.asarray(r.covariance)[good]
-        e = err[good]
+    def stats(k):
+        good = np.concatenate([np.asarray(r[0].result) == RESULTS.success for r in runs])
+        cov = np.concatenate([np.asarray(r[k].covariance) for r in runs])[good]
+        e = np.concatenate([r[2] for r in runs])[good]
         ratio = np.median(e**2 / np.diagonal(cov, axis1=1, axis2=2), axis=0)  # χ²(1) median: 0.455
-        return ratio, np.median(np.einsum("ni,nij,nj->n", e, np.linalg.inv(cov), e))
+        nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(cov), e)
+        return ratio, np.median(nees), np.mean(nees[nees < np.percentile(nees, 95)]), good.sum()
 
-    (r_plain, nees_plain), (r_shaped, nees_shaped) = stats(res), stats(shaped)
-    # measured on these 40 pairs: heading 1.12 -> 0.88 (pooled over seeds 0-2: 1.17 -> 0.73), NEES
-    # median 4.14 -> 4.34 (pooled 4.61 -> 3.85): the heading is fixed, the remaining NEES excess is
-    # a spread at fixed poses up to ~2× the linear model's (URG noise comparable to its beam spacing)
-    assert r_plain[2] > 1.0 and r_shaped[2] < 0.85 * r_plain[2], (r_plain, r_shaped)
-    assert 1.45 < nees_shaped < 5.0, (nees_plain, nees_shaped)
+    (r_plain, med_plain, _, _), (r_shaped, med_shaped, trim_shaped, n) = stats(0), stats(1)
+    # measured: heading ratio 1.16 -> 0.63; NEES median 4.63 -> 2.90, trimmed mean 5.09 -> 3.26
+    # (3.85 / 4.21 with the noise shape but without the trim model)
+    assert n >= 110
+    assert r_plain[2] > 1.0 and r_shaped[2] < 0.7 * r_plain[2], (r_plain, r_shaped)
+    # χ²(3): the median of 120 draws lies in 1.74–3.0 (99 %), the mean below the 95th percentile ≈ 2.6
+    assert med_plain > 3.0 and 1.74 < med_shaped < 3.0, (med_plain, med_shaped)
+    assert 1.8 < trim_shaped < 3.6, trim_shaped
+
+
+def test_truncation_factors_match_scipy():
+    """κ = Var(e | |e| < c) and P = P(|e| < c) of the trim model against scipy's truncated normal."""
+    from scipy import stats
+
+    from jfusion.registration import _plicp as P
+
+    c = np.array([0.3, 1.1, 2.0, 3.0, 6.0])
+    p, kp, kap = (np.asarray(v) for v in P._truncation(jnp.asarray(c)))
+    np.testing.assert_allclose(p, stats.norm.cdf(c) - stats.norm.cdf(-c), rtol=1e-12)
+    np.testing.assert_allclose(kap, stats.truncnorm(-c, c).var(), rtol=1e-10)
+    np.testing.assert_allclose(kp, p * kap, rtol=1e-12)
+    # no trim: κ = P = 1 (also for c = ∞, the masked rows)
+    np.testing.assert_array_equal(np.asarray(P._truncation(jnp.asarray([np.inf, 1e6]))[2]), [1.0, 1.0])
 
 
 def test_fitness_rmse_finite(synthetic):

@@ -189,8 +189,10 @@ class PLICPConfig(eqx.Module):
         range_noise: ``(σ_abs, σ_rel)``: the shape of the range noise, σ(r) = max(σ_abs, σ_rel r)
             (e.g. a URG-04LX: 1 cm, 1 % of range), for the covariance only (the estimate and its
             weights do not change): each reading's variance enters Censi's sandwich in proportion
-            to σ(r)², the common scale still estimated from the residuals. ``None``: the same
-            noise for every reading (a SICK LMS).
+            to σ(r)², the common scale still estimated from the residuals, and the adaptive
+            threshold, common to all readings, is modelled as a trim of each residual at its own
+            τ/σ_j (truncated-Gaussian factors; it cuts far URG-04LX readings at about one σ).
+            ``None``: the same noise for every reading (a SICK LMS).
         prior_sigma: ``(σ_t, σ_θ)`` (m, rad) of a Gaussian prior on T about ``init`` (e.g. the
             odometry's uncertainty), or ``None`` for no prior. The data term is scaled by 1/σ̂², so
             the prior only matters along directions the scans do not constrain (a corridor).
@@ -593,9 +595,30 @@ def _moment_factor(p2, a: _Association, w):
     return jnp.stack(cols, axis=1)
 
 
+def _truncation(c):
+    """A unit Gaussian kept where |e| < c: P = P(|e| < c), κ' = P − 2 c φ(c) = E[e² 1[|e| < c]] and
+    κ = κ'/P = Var(e | kept), with P and κ' floored at 1e-3 (a residual kept at c → 0 carries almost
+    no information) and c capped at 40 (P = κ = 1 long before; c φ(c) stays finite for c = ∞)."""
+    c = jnp.minimum(c, 40.0)
+    P = jnp.maximum(jax.scipy.special.erf(c / math.sqrt(2.0)), 1e-3)
+    kp = jnp.maximum(P - 2.0 * c * jnp.exp(-0.5 * c * c) / math.sqrt(2.0 * math.pi), 1e-3)
+    return P, kp, kp / P
+
+
+def _trim_factors(s2j, rw, m, tau, steps: int = 4):
+    """:func:`_truncation` of kept residuals cut at |r| ≤ τ (see :func:`_censi_covariance`) and σ_z²
+    from Σ r_j² = σ_z² Σ κ_j s_j² · m/(m − 3), by fixed-point steps from the untruncated value."""
+    dof = m / jnp.maximum(m - 3.0, 1.0)
+    sz2 = jnp.sum(rw * rw) / jnp.maximum(jnp.sum(s2j), 1e-12) * dof
+    for _ in range(steps):
+        P, kp, kap = _truncation(tau / jnp.sqrt(jnp.maximum(sz2 * s2j, 1e-30)))
+        sz2 = jnp.sum(rw * rw) / jnp.maximum(jnp.sum(s2j * kap), 1e-12) * dof
+    return kap, kp, P, sz2
+
+
 def _censi_covariance(
     x, scan1: LaserScan, scan2: LaserScan, lines: ReferenceLines, a: _Association, inv_prior, scale, floor_z2, null,
-    max_variance, range_noise=None,
+    max_variance, range_noise=None, tau=None,
 ):
     """Censi's closed-form covariance (GN form) and the information matrix H at pose x.
 
@@ -603,6 +626,16 @@ def _censi_covariance(
     by 1/s², s the inlier RMS), A = H/s² + Λ and Σ = A⁻¹ (σ_z² Σ_k v_k B_k B_kᵀ / s⁴ + Λ) A⁻¹. The
     relative variances v_k = (σ(r_k)/σ_abs)² of ``range_noise`` (1 without it) shape the noise of
     reading k; σ_z² = Σ r_j² / Σ_jk v_k g_jk² · m/(m − 3) is its scale at σ_abs.
+
+    **Trimming** (with ``range_noise``): the threshold |r| ≤ τ is common to readings whose σ differ,
+    so it cuts residual j at c_j = τ/σ_j, σ_j² = σ_z² s_j², s_j² = Σ_k v_k g_jk². Kept residuals are
+    then truncated Gaussians: with P_j = P(|e| < c_j) and κ'_j = P_j − 2 c_j φ(c_j), Stein's lemma
+    gives ψ(e_j) = e_j 1[|e_j| < τ] ≈ κ'_j e_j plus an independent remainder of variance
+    σ_j² (κ'_j − κ'_j²). Per kept residual (population sums estimated by 1/P_j): H = Σ κ_j J_j J_jᵀ
+    and B_k = Σ_j κ_j J_j g_jk with κ_j = κ'_j/P_j, the current scan's own readings enter with
+    κ_j² P_j v_j g_j², the remainders with s_j² (κ'_j − κ'_j²)/P_j, and σ_z² solves
+    Σ r_j² = σ_z² Σ κ_j s_j² (E[e² | kept] = σ² κ), a few fixed-point steps. ``tau=None`` or ∞:
+    no trim (κ = 1).
     """
     dtype = x.dtype
     c, s = jnp.cos(x[2]), jnp.sin(x[2])
@@ -646,10 +679,15 @@ def _censi_covariance(
     g1sq = alpha * alpha * row[:, 3] - 2.0 * alpha * w * row[:, 4] + w * w * row[:, 5]
     g2 = _dot(a.nrm, jnp.stack([c * u2x - s * u2y, s * u2x + c * u2y], axis=-1)) * w
     rw = a.r * w
-    H = _gram([J[:, i] for i in range(3)])
+    kap = None
+    if range_noise is not None and tau is not None:
+        s2j = g1sq + v2 * g2 * g2
+        kap, kp, Pj, sigma2 = _trim_factors(s2j, rw, m, tau)
+    H = _gram([J[:, i] for i in range(3)], kap)
     # B_l = Σ_j J_jᵀ g_jl over the residuals whose line uses beam l: sum J α and J per line first
     # (one segment sum), then spread them over the line's beams (static pads of its window columns)
-    PQ = jax.ops.segment_sum(jnp.concatenate([J * alpha[:, None], J * w[:, None]], axis=-1), a.j, num_segments=n1)
+    Jk = J if kap is None else J * kap[:, None]
+    PQ = jax.ops.segment_sum(jnp.concatenate([Jk * alpha[:, None], Jk * w[:, None]], axis=-1), a.j, num_segments=n1)
     (PQ,) = fusion_barrier(PQ.T)  # (6, n1): contiguous rows
 
     def spread(c):  # component c of B1: column k of line i goes to beam i + k − h
@@ -666,10 +704,13 @@ def _censi_covariance(
     if range_noise is None:
         mid = _gram(B1) + _gram(B2)
         gnorm = jnp.sum(g1sq) + jnp.sum(g2 * g2)
-    else:
+    elif kap is None:
         mid = _gram(B1, v1) + _gram(B2, v2)
         gnorm = jnp.sum(g1sq) + jnp.sum(v2 * g2 * g2)
-    sigma2 = jnp.sum(rw * rw) / jnp.maximum(gnorm, 1e-12) * m / jnp.maximum(m - 3.0, 1.0)
+    else:  # the trimmed residuals' linear parts, then their remainders
+        mid = _gram(B1, v1) + _gram(B2, v2 * kap * kap * Pj) + _gram([J[:, i] for i in range(3)], s2j * (kp - kp * kp) / Pj)
+    if kap is None:
+        sigma2 = jnp.sum(rw * rw) / jnp.maximum(gnorm, 1e-12) * m / jnp.maximum(m - 3.0, 1.0)
     # Noise in the reference normals adds spurious information E[δφ²] j_t j_tᵀ along each line's
     # tangent (j_t = ∂J/∂φ); remove its expectation so that a direction the scene does not
     # constrain (a corridor's axis) keeps no information: H_c = H − Σ σ_φ² j_t j_tᵀ, PSD-clipped.
@@ -677,7 +718,7 @@ def _censi_covariance(
     jt = jnp.concatenate([tng, _dot(tng, dq)[:, None]], axis=-1) * w[:, None]
     # σ_φ² of each line: σ_z²/extent (its TLS fit), or σ_z² Σ_k v_k ∂φ_k² with unequal noise
     var_phi = sig_z2 / jnp.maximum(row[:, 2], 1e-12) if range_noise is None else sig_z2 * row[:, 3]
-    Hc = H - _gram([jt[:, i] for i in range(3)], var_phi)
+    Hc = H - _gram([jt[:, i] for i in range(3)], var_phi if kap is None else var_phi * kap)
     lam_c, V_c = jnp.linalg.eigh(Hc)
     Hc = (V_c * jnp.maximum(lam_c, 0.0)[None, :]) @ V_c.T
     # a flagged unobservable direction d (zero vector otherwise) keeps no information at all
@@ -1011,7 +1052,7 @@ def _finish(scan1: LaserScan, scan2: LaserScan, pair: _Pair, state: _State, cfg:
         x = x.at[2].set(geometry.wrap_angle(x[2]))
     cov, H, _ = _censi_covariance(
         x, scan1, scan2, pair.lines, a, _inv_prior(cfg, dtype), jnp.maximum(a.rms, sig_min), sig_min * sig_min, null / S,
-        cfg.max_variance, cfg.range_noise,
+        cfg.max_variance, cfg.range_noise, state.tau,
     )
     eye = jnp.eye(3, dtype=dtype)
     cov = jnp.where(fail, jnp.where(eye > 0, jnp.inf, 0.0), cov)
