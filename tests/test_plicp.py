@@ -485,7 +485,7 @@ def test_censi_covariance_equals_the_sandwich_with_autodiff_range_derivatives(ra
     pr = P._project(x, b.points(), n1, full, a.angle_min, a.angle_increment, cfg.window)
     asc = P._associate_at(pr, 0.05, b.valid, P._point_table(lines, full, cfg.window), lines3, n1, full, cfg)
     cov, Hc, J = jax.jit(P._censi_covariance, static_argnums=(5, 9, 10))(
-        x, a, b, lines, asc, None, asc.rms, 1e-12, jnp.zeros(3), 1e2, range_noise
+        x, a, b, lines, asc, None, asc.rms, 1e-12, jnp.zeros(3), 1e2, range_noise, jnp.inf  # τ = ∞: no trim
     )
     inl = np.asarray(asc.inl)
     jj, u2 = np.asarray(asc.j)[inl], np.stack([np.cos(b.angles()), np.sin(b.angles())], -1)[inl]

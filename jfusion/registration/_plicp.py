@@ -605,20 +605,19 @@ def _truncation(c):
     return P, kp, kp / P
 
 
-def _trim_factors(s2j, rw, m, tau, steps: int = 4):
+def _trim_factors(s2j, scale2, tau, steps: int = 4):
     """:func:`_truncation` of kept residuals cut at |r| ≤ τ (see :func:`_censi_covariance`) and σ_z²
-    from Σ r_j² = σ_z² Σ κ_j s_j² · m/(m − 3), by fixed-point steps from the untruncated value."""
-    dof = m / jnp.maximum(m - 3.0, 1.0)
-    sz2 = jnp.sum(rw * rw) / jnp.maximum(jnp.sum(s2j), 1e-12) * dof
+    = ``scale2``(Σ κ_j s_j²), by fixed-point steps from the untruncated value."""
+    sz2 = scale2(jnp.sum(s2j))
     for _ in range(steps):
         P, kp, kap = _truncation(tau / jnp.sqrt(jnp.maximum(sz2 * s2j, 1e-30)))
-        sz2 = jnp.sum(rw * rw) / jnp.maximum(jnp.sum(s2j * kap), 1e-12) * dof
+        sz2 = scale2(jnp.sum(s2j * kap))
     return kap, kp, P, sz2
 
 
 def _censi_covariance(
     x, scan1: LaserScan, scan2: LaserScan, lines: ReferenceLines, a: _Association, inv_prior, scale, floor_z2, null,
-    max_variance, range_noise=None, tau=None,
+    max_variance, range_noise, tau,
 ):
     """Censi's closed-form covariance (GN form) and the information matrix H at pose x.
 
@@ -634,8 +633,8 @@ def _censi_covariance(
     σ_j² (κ'_j − κ'_j²). Per kept residual (population sums estimated by 1/P_j): H = Σ κ_j J_j J_jᵀ
     and B_k = Σ_j κ_j J_j g_jk with κ_j = κ'_j/P_j, the current scan's own readings enter with
     κ_j² P_j v_j g_j², the remainders with s_j² (κ'_j − κ'_j²)/P_j, and σ_z² solves
-    Σ r_j² = σ_z² Σ κ_j s_j² (E[e² | kept] = σ² κ), a few fixed-point steps. ``tau=None`` or ∞:
-    no trim (κ = 1).
+    Σ r_j² = σ_z² Σ κ_j s_j² (E[e² | kept] = σ² κ), a few fixed-point steps. τ = ∞: no trim
+    (κ = P = 1, no remainders: the plain sandwich with the noise shape).
     """
     dtype = x.dtype
     c, s = jnp.cos(x[2]), jnp.sin(x[2])
@@ -679,10 +678,15 @@ def _censi_covariance(
     g1sq = alpha * alpha * row[:, 3] - 2.0 * alpha * w * row[:, 4] + w * w * row[:, 5]
     g2 = _dot(a.nrm, jnp.stack([c * u2x - s * u2y, s * u2x + c * u2y], axis=-1)) * w
     rw = a.r * w
+    rnorm = jnp.sum(rw * rw) * m / jnp.maximum(m - 3.0, 1.0)
+
+    def scale2(gnorm):  # σ_z² = Σ r_j² / (the residuals' summed relative variances) · m/(m − 3)
+        return rnorm / jnp.maximum(gnorm, 1e-12)
+
     kap = None
-    if range_noise is not None and tau is not None:
+    if range_noise is not None:
         s2j = g1sq + v2 * g2 * g2
-        kap, kp, Pj, sigma2 = _trim_factors(s2j, rw, m, tau)
+        kap, kp, Pj, sigma2 = _trim_factors(s2j, scale2, tau)
     H = _gram([J[:, i] for i in range(3)], kap)
     # B_l = Σ_j J_jᵀ g_jl over the residuals whose line uses beam l: sum J α and J per line first
     # (one segment sum), then spread them over the line's beams (static pads of its window columns)
@@ -703,14 +707,9 @@ def _censi_covariance(
     B2 = [J[:, i] * g2 for i in range(3)]
     if range_noise is None:
         mid = _gram(B1) + _gram(B2)
-        gnorm = jnp.sum(g1sq) + jnp.sum(g2 * g2)
-    elif kap is None:
-        mid = _gram(B1, v1) + _gram(B2, v2)
-        gnorm = jnp.sum(g1sq) + jnp.sum(v2 * g2 * g2)
+        sigma2 = scale2(jnp.sum(g1sq) + jnp.sum(g2 * g2))
     else:  # the trimmed residuals' linear parts, then their remainders
         mid = _gram(B1, v1) + _gram(B2, v2 * kap * kap * Pj) + _gram([J[:, i] for i in range(3)], s2j * (kp - kp * kp) / Pj)
-    if kap is None:
-        sigma2 = jnp.sum(rw * rw) / jnp.maximum(gnorm, 1e-12) * m / jnp.maximum(m - 3.0, 1.0)
     # Noise in the reference normals adds spurious information E[δφ²] j_t j_tᵀ along each line's
     # tangent (j_t = ∂J/∂φ); remove its expectation so that a direction the scene does not
     # constrain (a corridor's axis) keeps no information: H_c = H − Σ σ_φ² j_t j_tᵀ, PSD-clipped.
