@@ -263,3 +263,21 @@ def test_odometry_pipeline_option_errors(tmp_path):
         run_odometry(log, out=tmp_path, mode="map", graph=True)
     with pytest.raises(InputError, match="map_radius"):
         run_odometry(log, out=tmp_path, mode="pairwise", map_radius=3.0)
+    with pytest.raises(InputError, match="sensor"):
+        run_odometry(log, out=tmp_path, sensor="lms_291")
+
+
+def test_odometry_pipeline_sensor_noise_model():
+    """``--sensor``: PL-ICP gets the profile's noise model for its covariance, the Hausdorff
+    matcher the profile's line thresholds; without it one noise level for every reading."""
+    from jfusion.lines import LineParams
+    from jfusion.pipelines._odometry import _matcher_options
+    from jfusion.scan import URG_04LX
+
+    inc = URG_04LX.angle_increment
+    plain = _matcher_options("pl-icp", None, inc, 682, True)
+    urg = _matcher_options("pl-icp", "urg_04lx", inc, 682, True)
+    assert "range_noise" not in plain and urg == {**plain, "range_noise": (0.01, 0.01, 1.0)}
+    assert plain["prior_sigma"] == (0.05, 0.05) and "prior_sigma" not in _matcher_options("pl-icp", None, inc, 682, False)
+    assert _matcher_options("hausdorff", None, inc, 682, True) == {}
+    assert _matcher_options("hausdorff", "urg_04lx", inc, 682, True) == {"line_params": LineParams.for_profile(URG_04LX)}

@@ -137,14 +137,15 @@ def test_covariance_consistency(synthetic):
 
 
 def test_range_noise_makes_the_urg_covariance_consistent(synthetic):
-    """σ(r) = max(1 cm, 1 % r) in the covariance (poses unchanged): the URG-04LX's far, noisier
+    """The profile's σ(r) = max(1 cm, 1 % r) in the covariance (``PLICPConfig.for_profile``, poses
+    unchanged): the URG-04LX's far, noisier
     readings carry the heading (a common σ made its variance ~2.5× too small), and the adaptive
     threshold, set by the many near readings, trims them at about one of their σ (modelled as
     truncated Gaussians). Pooled over seeds 0–2 (120 pairs, one compiled shape)."""
     profile, s1, s2, guess, res, err = synthetic
     if profile is not URG_04LX:
         pytest.skip("the heteroscedastic profile")
-    cfg = PLICPConfig(range_noise=(0.01, 0.01))
+    cfg = PLICPConfig.for_profile(URG_04LX)
     shaped_fn = jax.jit(jax.vmap(lambda a, b, x: plicp(a, b, init=_xy(x), config=cfg)))
     shaped = shaped_fn(s1, s2, guess)
     np.testing.assert_array_equal(np.asarray(shaped.T.parameters()), np.asarray(res.T.parameters()))
@@ -170,6 +171,31 @@ def test_range_noise_makes_the_urg_covariance_consistent(synthetic):
     # χ²(3): the median of 120 draws lies in 1.74–3.0 (99 %), the mean below the 95th percentile ≈ 2.6
     assert med_plain > 3.0 and 1.74 < med_shaped < 3.0, (med_plain, med_shaped)
     assert 1.8 < trim_shaped < 3.6, trim_shaped
+
+
+def test_for_profile_takes_the_sensor_noise_model():
+    """``PLICPConfig.for_profile``: the profile's σ(r) (knee form) as ``range_noise``, the same
+    relative variances the simulator's noise has; the two-number form is max(σ_abs, σ_rel r)."""
+    from jfusion.registration import _plicp as P
+
+    z = jnp.linspace(0.0, 6.0, 601)
+    urg = PLICPConfig.for_profile("urg_04lx", window=3)
+    assert urg.range_noise == (0.01, 0.01, 1.0) and urg.window == 3
+    np.testing.assert_allclose(P._relative_variance(z, urg.range_noise), (URG_04LX.noise_std(z) / 0.01) ** 2, rtol=1e-12)
+    np.testing.assert_allclose(P._relative_variance(z, (0.01, 0.01)), np.maximum(1.0, np.asarray(z)) ** 2, rtol=1e-12)
+    jump = SensorProfile(**{**URG_04LX.__dict__, "name": "jump", "noise_rel": 0.02, "noise_knee": 2.0})
+    v = np.asarray(P._relative_variance(z, PLICPConfig.for_profile(jump).range_noise))
+    np.testing.assert_allclose(v, (np.asarray(jump.noise_std(z)) / 0.01) ** 2, rtol=1e-12)
+    assert v[200] == 1.0 and v[201] > 16.0  # 1 cm up to 2 m, then 2 % of range
+    sick = PLICPConfig.for_profile(SICK_PLS)
+    assert sick.range_noise == (SICK_PLS.noise_abs, 0.0) and np.all(np.asarray(P._relative_variance(z, sick.range_noise)) == 1.0)
+    with pytest.raises(InputError, match="no sensor profile"):
+        PLICPConfig.for_profile("lms_291")
+    with pytest.raises(InputError, match="noise_abs"):
+        PLICPConfig.for_profile(SensorProfile(**{**SICK_PLS.__dict__, "noise_abs": 0.0}))
+    for bad in ((0.01, 0.0, 1.0), (0.01, 0.01, 0.0), (0.0, 0.01), (0.01,)):
+        with pytest.raises(InputError, match="range_noise"):
+            PLICPConfig(range_noise=bad)
 
 
 def test_truncation_factors_match_scipy():
@@ -468,7 +494,7 @@ def test_small_normal_solver_is_least_squares():
     np.testing.assert_allclose(x[:2], np.linalg.lstsq(A0[:, :2], b, rcond=None)[0], atol=1e-12)
 
 
-@pytest.mark.parametrize("range_noise", [None, (0.01, 0.01)], ids=["common", "shaped"])
+@pytest.mark.parametrize("range_noise", [None, (0.01, 0.01, 1.5)], ids=["common", "shaped"])
 def test_censi_covariance_equals_the_sandwich_with_autodiff_range_derivatives(range_noise):
     """The closed-form assembly (line Jacobians spread over their beams, per-beam variances) equals
     σ² H⁻¹ (Jₓᵀ J_z V J_zᵀ Jₓ) H⁻¹ with J_z = jax.jacfwd of the residuals through the line fits."""
@@ -498,7 +524,8 @@ def test_censi_covariance_equals_the_sandwich_with_autodiff_range_derivatives(ra
     z1, z2 = jnp.where(a.valid, a.ranges, 0.0), b.ranges[inl]
     Jz = np.concatenate([np.asarray(m) for m in jax.jit(jax.jacfwd(residuals, argnums=(0, 1)))(z1, z2)], axis=1)
     zs = np.concatenate([z1, z2])
-    v = np.ones(zs.size) if range_noise is None else np.maximum(1.0, zs * range_noise[1] / range_noise[0]) ** 2
+    # σ(z) = 1 cm up to 1.5 m, 1 % of range beyond (a jump from 1 to 1.5 cm at the knee)
+    v = np.ones(zs.size) if range_noise is None else np.where(zs <= range_noise[2], 1.0, (zs * range_noise[1] / range_noise[0]) ** 2)
     r, Jx = np.asarray(jax.jit(residuals)(z1, z2)), np.asarray(J)[inl]
     sigma2 = np.sum(r * r) / np.sum(Jz**2 * v) * r.size / (r.size - 3)
     H, B = Jx.T @ Jx, Jx.T @ Jz

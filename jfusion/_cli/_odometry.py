@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from ..scan import PROFILES
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -36,6 +38,10 @@ def register(sub) -> None:
     p.add_argument("--map-radius", type=float, metavar="M",
                    help="scan to map: keyframes of an earlier visit within M metres are a scan's map "
                         "(default 3; implies --mode map)")
+    p.add_argument("--sensor", choices=sorted(PROFILES),
+                   help="the laser's noise model: PL-ICP's covariance weighs each reading by its range "
+                        "noise (e.g. urg_04lx: 1 cm, 1 %% beyond 1 m), the hausdorff matcher uses its line "
+                        "defaults (default: one noise level for all readings)")
     p.add_argument("--out", metavar="DIR", required=True, help="output folder")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -54,6 +60,7 @@ def _run(args) -> int:
         mode=args.mode,
         max_scans=args.max_scans,
         map_radius=args.map_radius,
+        sensor=args.sensor,
         progress=not args.quiet,
     )
     if args.json:

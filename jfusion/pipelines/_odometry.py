@@ -127,6 +127,25 @@ def _figures(out: pathlib.Path, odo, est, scans, laser_poses, title):
     plt.close(fig)
 
 
+def _matcher_options(matcher: str, sensor: str | None, inc: float, n_beams: int, have_odo: bool) -> dict:
+    """The matcher's options for a log of ``n_beams`` beams ``inc`` rad apart: PL-ICP's normals
+    from about ±3° of neighbours, an odometry prior when the log has odometry, the ``sensor``
+    profile's noise model (PL-ICP's covariance, the Hausdorff matcher's line thresholds)."""
+    from ..lines import LineParams
+    from ..registration import PLICPConfig
+
+    if matcher == "hausdorff":
+        if sensor is None:
+            return {}
+        return {"line_params": LineParams.for_profile(sensor, capacity=64 if n_beams > 360 else 32)}
+    opts = dict(normal_window=int(np.clip(round(math.radians(3.0) / inc), 2, 6)), window=4)
+    if have_odo:
+        opts["prior_sigma"] = (0.05, 0.05)
+    if sensor is not None:
+        opts["range_noise"] = PLICPConfig.for_profile(sensor).range_noise
+    return opts
+
+
 def _metric_dict(m) -> dict:
     return {
         "trans_mean_m": m.trans_mean,
@@ -153,6 +172,7 @@ def run_odometry(
     mode: str = "sequential",
     max_scans: int | None = None,
     map_radius: float | None = None,
+    sensor: str | None = None,
     progress: bool = True,
 ) -> dict:
     """Run laser odometry (and optionally pose-graph SLAM) on a CARMEN log and write the outputs.
@@ -169,6 +189,11 @@ def run_odometry(
         map_radius: scan-to-map mode: keyframes of an earlier visit within this radius (m) of a
             scan are its map (default 3 m, see :func:`jfusion.registration.sequential_odometry`);
             giving it selects ``mode="map"``.
+        sensor: a :data:`jfusion.scan.PROFILES` name whose range-noise model the matcher uses
+            (CARMEN logs carry one accuracy figure at most): PL-ICP's covariance shapes each
+            reading's noise by it (``PLICPConfig.for_profile``; the poses do not change), the
+            Hausdorff matcher extracts lines with ``LineParams.for_profile``. ``None``: one noise
+            level for every reading, the line defaults.
         progress: progress bars.
 
     Returns:
@@ -186,6 +211,7 @@ def run_odometry(
         relative_poses,
         sequential_odometry,
     )
+    from ..scan import PROFILES
 
     if matcher not in MATCHERS:
         raise InputError(f"matcher: expected one of {list(MATCHERS)}, got {matcher!r}")
@@ -199,6 +225,8 @@ def run_odometry(
         raise InputError(f"map_radius: a radius > 0 (m) of the scan-to-map mode, got {map_radius!r} with mode {mode!r}")
     if graph and (mode != "sequential" or matcher != "pl-icp"):
         raise InputError("--graph needs the sequential mode and the pl-icp matcher (loop closures are verified by PL-ICP)")
+    if sensor is not None and sensor not in PROFILES:
+        raise InputError(f"sensor: no sensor profile named {sensor!r}; known: {sorted(PROFILES)}")
     if max_scans is not None and max_scans < 2:
         raise InputError(f"max_scans: need at least 2, got {max_scans}")
     out = pathlib.Path(out)
@@ -217,12 +245,7 @@ def run_odometry(
         T_rl = np.zeros(3)
     odo_laser = _compose(odo, np.broadcast_to(T_rl, odo.shape))
     init = relative_poses(odo_laser) if have_odo else None
-    inc = abs(float(recs[0].angle_increment))
-    opts = dict(normal_window=int(np.clip(round(math.radians(3.0) / inc), 2, 6)), window=4)
-    if matcher == "pl-icp" and have_odo:
-        opts["prior_sigma"] = (0.05, 0.05)
-    if matcher == "hausdorff":
-        opts = {}
+    opts = _matcher_options(matcher, sensor, abs(float(recs[0].angle_increment)), recs[0].n_beams, have_odo)
     t_read = time.perf_counter() - t_start
 
     t0 = time.perf_counter()
@@ -272,6 +295,7 @@ def run_odometry(
         "matcher": matcher,
         "mode": mode,
         "graph": bool(graph),
+        "sensor": sensor,
         "pairs_per_s": pairs_per_s,
         "match_s": t_match,
         "read_s": t_read,

@@ -88,7 +88,7 @@ from .._smallops import gram as _gram
 from ..losses import AbstractLoss, HuberLoss
 from ..errors import InputError
 from ..kernels._fusion import fusion_barrier
-from ..scan import LaserScan
+from ..scan import PROFILES, LaserScan, SensorProfile
 from ._result import RESULTS, RegistrationResult2D
 
 __all__ = ["PLICPConfig", "ReferenceLines", "SmallNormal", "plicp", "plicp_batch", "reference_lines"]
@@ -186,8 +186,10 @@ class PLICPConfig(eqx.Module):
             direction (solution remapping) rather than the solve's, which there follows normal
             noise and the few features below the ``degeneracy_ratio`` (False keeps the solve's:
             for matches against a wide map, whose weak features along a corridor are real).
-        range_noise: ``(σ_abs, σ_rel)``: the shape of the range noise, σ(r) = max(σ_abs, σ_rel r)
-            (e.g. a URG-04LX: 1 cm, 1 % of range), for the covariance only (the estimate and its
+        range_noise: ``(σ_abs, σ_rel)`` or ``(σ_abs, σ_rel, knee)``: the shape of the range noise,
+            σ(r) = σ_abs up to ``knee`` metres and σ_rel r beyond (knee σ_abs/σ_rel by default, i.e.
+            max(σ_abs, σ_rel r); e.g. a URG-04LX: 1 cm, 1 % of range; :meth:`for_profile` takes
+            it from a :class:`~jfusion.scan.SensorProfile`), for the covariance only (the estimate and its
             weights do not change): each reading's variance enters Censi's sandwich in proportion
             to σ(r)², the common scale still estimated from the residuals, and the adaptive
             threshold, common to all readings, is modelled as a trim of each residual at its own
@@ -241,10 +243,38 @@ class PLICPConfig(eqx.Module):
             raise InputError(f"prior_sigma: expected (sigma_t > 0, sigma_theta > 0), got {self.prior_sigma!r}")
         if not (self.tolerance > 0 and self.degeneracy_ratio >= 0):
             raise InputError("tolerance/degeneracy_ratio: must be > 0 and >= 0")
-        if self.range_noise is not None and not (
-            len(self.range_noise) == 2 and self.range_noise[0] > 0 and self.range_noise[1] >= 0
+        rn = self.range_noise
+        if rn is not None and not (
+            len(rn) in (2, 3) and rn[0] > 0 and rn[1] >= 0 and (len(rn) == 2 or (rn[1] > 0 and rn[2] > 0))
         ):
-            raise InputError(f"range_noise: expected (sigma_abs > 0, sigma_rel >= 0), got {self.range_noise!r}")
+            raise InputError(
+                f"range_noise: expected (sigma_abs > 0, sigma_rel >= 0) or (sigma_abs > 0, sigma_rel > 0, knee > 0), "
+                f"got {self.range_noise!r}"
+            )
+
+    @classmethod
+    def for_profile(cls, profile: SensorProfile | str, **overrides) -> "PLICPConfig":
+        """The defaults with the sensor's noise model as ``range_noise`` (a
+        :class:`~jfusion.scan.SensorProfile` or its name): σ(r) = ``noise_abs`` up to
+        ``noise_knee``, ``noise_rel`` · r beyond, as the profile simulates it. Any field can be
+        overridden by keyword.
+
+        Raises:
+            InputError: an unknown profile name, or a noiseless profile (``noise_abs`` = 0).
+        """
+        if isinstance(profile, str):
+            if profile not in PROFILES:
+                raise InputError(f"profile: no sensor profile named {profile!r}; known: {sorted(PROFILES)}")
+            profile = PROFILES[profile]
+        if not isinstance(profile, SensorProfile):
+            raise InputError(f"profile: expected a SensorProfile or its name, got {type(profile).__name__}")
+        if not profile.noise_abs > 0:
+            raise InputError(f"profile {profile.name!r}: noise_abs must be > 0 for a noise model, got {profile.noise_abs}")
+        if profile.noise_rel > 0 and math.isfinite(profile.noise_knee):
+            noise = (profile.noise_abs, profile.noise_rel, profile.noise_knee)
+        else:
+            noise = (profile.noise_abs, 0.0)
+        return cls(**{"range_noise": noise, **overrides})
 
 
 class ReferenceLines(eqx.Module):
@@ -615,6 +645,13 @@ def _trim_factors(s2j, scale2, tau, steps: int = 4):
     return kap, kp, P, sz2
 
 
+def _relative_variance(z, range_noise):
+    """v = (σ(z)/σ_abs)² of ``range_noise`` ``(σ_abs, σ_rel[, knee])``: 1 up to the knee, (σ_rel z/σ_abs)² beyond."""
+    a = range_noise[1] / range_noise[0]
+    knee = range_noise[2] if len(range_noise) == 3 else (1.0 / a if a > 0 else math.inf)
+    return jnp.where(z <= knee, 1.0, (a * z) ** 2)
+
+
 def _censi_covariance(
     x, scan1: LaserScan, scan2: LaserScan, lines: ReferenceLines, a: _Association, inv_prior, scale, floor_z2, null,
     max_variance, range_noise, tau,
@@ -647,11 +684,8 @@ def _censi_covariance(
         v1 = v2 = None
         vw = [1.0] * (2 * h + 1)
     else:
-        def rel_var(z):
-            return jnp.maximum(1.0, (range_noise[1] / range_noise[0]) * z) ** 2
-
-        v1 = rel_var(jnp.where(scan1.valid, scan1.ranges, 0.0).astype(dtype))
-        v2 = rel_var(z2)
+        v1 = _relative_variance(jnp.where(scan1.valid, scan1.ranges, 0.0).astype(dtype), range_noise)
+        v2 = _relative_variance(z2, range_noise)
         vpad = _padded(v1, full, h)
         vw = [vpad[k : k + n1] for k in range(2 * h + 1)]  # v of each line's beams, by window column
 
