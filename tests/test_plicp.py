@@ -127,11 +127,12 @@ def test_covariance_consistency(synthetic):
     median, trimmed = np.median(nees), np.mean(nees[nees < np.percentile(nees, 95)])
     if profile is SICK_1CM:
         # χ²(3): median 2.37 (99 % range of a median of 40 samples 1.45–3.6), mean below its 95th
-        # percentile 2.6; measured 2.70 and 3.24 (pooled over seeds 0–2: 2.81, 3.21)
+        # percentile 2.6; measured 2.45 and 2.78 (pooled over seeds 0–2: 2.56, 2.97; 2.74, 3.22
+        # before the covariance modelled the adaptive threshold's trim)
         assert 1.45 < median < 3.6 and 1.8 < trimmed < 4.0, (median, trimmed)
     else:
         # URG-04LX with one common σ: the far, noisier readings carry the heading, so the heading
-        # variance is ~3× too small and the bounds allow it (measured 4.18 and 5.1);
+        # variance is ~2× too small and the bounds allow it (measured 3.80 and 4.64);
         # PLICPConfig.range_noise fixes most of it, see the test below
         assert 1.45 < median < 5.0 and 1.8 < trimmed < 7.0, (median, trimmed)
 
@@ -164,10 +165,10 @@ def test_range_noise_makes_the_urg_covariance_consistent(synthetic):
         return ratio, np.median(nees), np.mean(nees[nees < np.percentile(nees, 95)]), good.sum()
 
     (r_plain, med_plain, _, _), (r_shaped, med_shaped, trim_shaped, n) = stats(0), stats(1)
-    # measured: heading ratio 1.16 -> 0.63; NEES median 4.63 -> 2.90, trimmed mean 5.09 -> 3.26
-    # (3.85 / 4.21 with the noise shape but without the trim model)
+    # measured: heading ratio 1.05 -> 0.63; NEES median 3.78 -> 2.90, trimmed mean 4.33 -> 3.26
+    # (without the trim model 4.63 -> 3.85, trimmed 5.09 -> 4.21)
     assert n >= 110
-    assert r_plain[2] > 1.0 and r_shaped[2] < 0.7 * r_plain[2], (r_plain, r_shaped)
+    assert r_plain[2] > 0.9 and r_shaped[2] < 0.7 * r_plain[2], (r_plain, r_shaped)
     # χ²(3): the median of 120 draws lies in 1.74–3.0 (99 %), the mean below the 95th percentile ≈ 2.6
     assert med_plain > 3.0 and 1.74 < med_shaped < 3.0, (med_plain, med_shaped)
     assert 1.8 < trim_shaped < 3.6, trim_shaped

@@ -54,7 +54,11 @@ line fit, in closed form: :func:`_line_jacobians`),
 which accounts for reference noise shared by neighbouring residuals (the plain σ² H⁻¹ is
 over-confident by 2–5× on noisy scans). The range noise σ² is estimated from the inlier residuals,
 σ̂² = Σ r_j² / Σ_j ‖g_j‖² · m/(m − 3); with ``range_noise`` each reading k weighs in with its
-relative variance v_k = (σ(r_k)/σ_abs)² (Σ_k v_k B_k B_kᵀ, Σ_jk v_k g_jk²). **Degeneracy** (a corridor: one direction unobservable) is
+relative variance v_k = (σ(r_k)/σ_abs)² (Σ_k v_k B_k B_kᵀ, Σ_jk v_k g_jk²). The adaptive threshold
+keeps residual j when |r_j| ≤ τ, a trim at τ/σ_j of its own noise; kept residuals are modelled as
+truncated Gaussians (linear part and remainder by Stein's lemma, :func:`_censi_covariance`): NEES
+medians on the test pairs 4.63 → 3.78 (URG-04LX, one σ), 2.74 → 2.56 (SICK geometry; χ²(3): 2.37),
+2.90 with the URG-04LX's noise shape. **Degeneracy** (a corridor: one direction unobservable) is
 judged on the information matrix with θ scaled by the RMS radius of the inliers (unitless):
 λ_min < ``degeneracy_ratio`` · λ_max is flagged ``degenerate``; the covariance then stays finite
 (``max_variance`` along directions without information), huge along the unobservable one, and
@@ -191,10 +195,10 @@ class PLICPConfig(eqx.Module):
             max(σ_abs, σ_rel r); e.g. a URG-04LX: 1 cm, 1 % of range; :meth:`for_profile` takes
             it from a :class:`~jfusion.scan.SensorProfile`), for the covariance only (the estimate and its
             weights do not change): each reading's variance enters Censi's sandwich in proportion
-            to σ(r)², the common scale still estimated from the residuals, and the adaptive
-            threshold, common to all readings, is modelled as a trim of each residual at its own
-            τ/σ_j (truncated-Gaussian factors; it cuts far URG-04LX readings at about one σ).
-            ``None``: the same noise for every reading (a SICK LMS).
+            to σ(r)², the common scale still estimated from the residuals (the adaptive threshold,
+            common to all readings, then cuts far URG-04LX readings at about one σ, which the trim
+            model of the covariance accounts for). ``None``: the same noise for every reading (a
+            SICK LMS).
         prior_sigma: ``(σ_t, σ_θ)`` (m, rad) of a Gaussian prior on T about ``init`` (e.g. the
             odometry's uncertainty), or ``None`` for no prior. The data term is scaled by 1/σ̂², so
             the prior only matters along directions the scans do not constrain (a corridor).
@@ -663,8 +667,9 @@ def _censi_covariance(
     relative variances v_k = (σ(r_k)/σ_abs)² of ``range_noise`` (1 without it) shape the noise of
     reading k; σ_z² = Σ r_j² / Σ_jk v_k g_jk² · m/(m − 3) is its scale at σ_abs.
 
-    **Trimming** (with ``range_noise``): the threshold |r| ≤ τ is common to readings whose σ differ,
-    so it cuts residual j at c_j = τ/σ_j, σ_j² = σ_z² s_j², s_j² = Σ_k v_k g_jk². Kept residuals are
+    **Trimming**: the threshold |r| ≤ τ is common to residuals whose σ differ (σ_j holds the noise
+    of residual j's reference line, which grows away from the line's centre, and with
+    ``range_noise`` its readings' σ(r)), so it cuts residual j at c_j = τ/σ_j, σ_j² = σ_z² s_j², s_j² = Σ_k v_k g_jk². Kept residuals are
     then truncated Gaussians: with P_j = P(|e| < c_j) and κ'_j = P_j − 2 c_j φ(c_j), Stein's lemma
     gives ψ(e_j) = e_j 1[|e_j| < τ] ≈ κ'_j e_j plus an independent remainder of variance
     σ_j² (κ'_j − κ'_j²). Per kept residual (population sums estimated by 1/P_j): H = Σ κ_j J_j J_jᵀ
@@ -680,8 +685,8 @@ def _censi_covariance(
     h = lines.weights.shape[1] // 2
     full = _full_circle(n1, scan1.angle_increment)
     dphi, dcn = _line_jacobians(scan1, lines, full)
-    if range_noise is None:
-        v1 = v2 = None
+    if range_noise is None:  # one noise level for every reading
+        v1 = v2 = 1.0
         vw = [1.0] * (2 * h + 1)
     else:
         v1 = _relative_variance(jnp.where(scan1.valid, scan1.ranges, 0.0).astype(dtype), range_noise)
@@ -692,9 +697,9 @@ def _censi_covariance(
     def total(f):  # Σ_k f(v_k, ∂φ_k, n·∂c_k) over the window columns
         return functools.reduce(jnp.add, [f(v, p, q) for v, p, q in zip(vw, dphi, dcn)])
 
-    # per reference beam [c, extent, Σ_k v ∂φ², Σ_k v ∂φ n·∂c, Σ_k v (n·∂c)²], gathered once per point
+    # per reference beam [c, Σ_k v ∂φ², Σ_k v ∂φ n·∂c, Σ_k v (n·∂c)²], gathered once per point
     per_line = jnp.stack(
-        [lines.centres[:, 0], lines.centres[:, 1], lines.extent,
+        [lines.centres[:, 0], lines.centres[:, 1],
          total(lambda v, p, q: v * p * p), total(lambda v, p, q: v * p * q), total(lambda v, p, q: v * q * q)], axis=-1,
     )  # fmt: skip
     row = per_line[a.j]
@@ -709,7 +714,7 @@ def _censi_covariance(
     tng = jnp.stack([-a.nrm[:, 1], a.nrm[:, 0]], axis=-1)
     alpha = _dot(tng, q - row[:, 0:2]) * w
     # Σ_k g1_jk² with g1_jk = α_j ∂φ_k − w_j n·∂c_k (the reference beams of residual j's line)
-    g1sq = alpha * alpha * row[:, 3] - 2.0 * alpha * w * row[:, 4] + w * w * row[:, 5]
+    g1sq = alpha * alpha * row[:, 2] - 2.0 * alpha * w * row[:, 3] + w * w * row[:, 4]
     g2 = _dot(a.nrm, jnp.stack([c * u2x - s * u2y, s * u2x + c * u2y], axis=-1)) * w
     rw = a.r * w
     rnorm = jnp.sum(rw * rw) * m / jnp.maximum(m - 3.0, 1.0)
@@ -717,14 +722,12 @@ def _censi_covariance(
     def scale2(gnorm):  # σ_z² = Σ r_j² / (the residuals' summed relative variances) · m/(m − 3)
         return rnorm / jnp.maximum(gnorm, 1e-12)
 
-    kap = None
-    if range_noise is not None:
-        s2j = g1sq + v2 * g2 * g2
-        kap, kp, Pj, sigma2 = _trim_factors(s2j, scale2, tau)
+    s2j = g1sq + v2 * g2 * g2
+    kap, kp, Pj, sigma2 = _trim_factors(s2j, scale2, tau)
     H = _gram([J[:, i] for i in range(3)], kap)
     # B_l = Σ_j J_jᵀ g_jl over the residuals whose line uses beam l: sum J α and J per line first
     # (one segment sum), then spread them over the line's beams (static pads of its window columns)
-    Jk = J if kap is None else J * kap[:, None]
+    Jk = J * kap[:, None]
     PQ = jax.ops.segment_sum(jnp.concatenate([Jk * alpha[:, None], Jk * w[:, None]], axis=-1), a.j, num_segments=n1)
     (PQ,) = fusion_barrier(PQ.T)  # (6, n1): contiguous rows
 
@@ -739,19 +742,16 @@ def _censi_covariance(
 
     B1 = fusion_barrier(*(spread(c) for c in range(3)))
     B2 = [J[:, i] * g2 for i in range(3)]
-    if range_noise is None:
-        mid = _gram(B1) + _gram(B2)
-        sigma2 = scale2(jnp.sum(g1sq) + jnp.sum(g2 * g2))
-    else:  # the trimmed residuals' linear parts, then their remainders
-        mid = _gram(B1, v1) + _gram(B2, v2 * kap * kap * Pj) + _gram([J[:, i] for i in range(3)], s2j * (kp - kp * kp) / Pj)
+    # the trimmed residuals' linear parts, then their remainders
+    mid = _gram(B1, v1) + _gram(B2, v2 * kap * kap * Pj) + _gram([J[:, i] for i in range(3)], s2j * (kp - kp * kp) / Pj)
     # Noise in the reference normals adds spurious information E[δφ²] j_t j_tᵀ along each line's
     # tangent (j_t = ∂J/∂φ); remove its expectation so that a direction the scene does not
     # constrain (a corridor's axis) keeps no information: H_c = H − Σ σ_φ² j_t j_tᵀ, PSD-clipped.
     sig_z2 = jnp.maximum(sigma2, floor_z2)
     jt = jnp.concatenate([tng, _dot(tng, dq)[:, None]], axis=-1) * w[:, None]
-    # σ_φ² of each line: σ_z²/extent (its TLS fit), or σ_z² Σ_k v_k ∂φ_k² with unequal noise
-    var_phi = sig_z2 / jnp.maximum(row[:, 2], 1e-12) if range_noise is None else sig_z2 * row[:, 3]
-    Hc = H - _gram([jt[:, i] for i in range(3)], var_phi if kap is None else var_phi * kap)
+    # σ_φ² = σ_z² Σ_k v_k ∂φ_k² of each line (≈ σ_z²/extent of its TLS fit when v = 1)
+    var_phi = sig_z2 * row[:, 2]
+    Hc = H - _gram([jt[:, i] for i in range(3)], var_phi * kap)
     lam_c, V_c = jnp.linalg.eigh(Hc)
     Hc = (V_c * jnp.maximum(lam_c, 0.0)[None, :]) @ V_c.T
     # a flagged unobservable direction d (zero vector otherwise) keeps no information at all
