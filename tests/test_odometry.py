@@ -14,6 +14,8 @@ import pytest
 from jfusion import geometry
 from jfusion.errors import InputError
 from jfusion.registration import (
+    RESULTS,
+    PLICPConfig,
     RegistrationResult2D,
     compose_poses,
     match_scans,
@@ -21,7 +23,7 @@ from jfusion.registration import (
     relative_poses,
     sequential_odometry,
 )
-from jfusion.scan import SICK_PLS, SensorProfile
+from jfusion.scan import SICK_PLS, URG_04LX, SensorProfile
 from test_plicp import ROOM, _free, make_scan
 
 SICK_1CM = SensorProfile(**{**SICK_PLS.__dict__, "name": "sick_1cm", "noise_abs": 0.01})
@@ -64,6 +66,53 @@ def test_pairwise_odometry_chunked(sequence):
     # chunking is invisible: a single chunk gives the same poses
     res1 = pairwise_odometry(scans, init=odo, chunk_size=64)
     np.testing.assert_allclose(np.asarray(res1.T.parameters()), np.asarray(res.T.parameters()), atol=1e-9)
+
+
+def _simulated_run(profile, seed, n=41):
+    """The foundation simulator: an oval through System 1's two_cubes room (6 × 5 m, the 0.5 m cube
+    at laser height inside the loop), ~0.3 m and 9° per scan with a heading wobble, scans ray-cast
+    by ``jfusion.sim.simulate_scan`` with the profile's noise and dropped readings, odometry-quality
+    guesses."""
+    from jfusion import sim
+
+    world = sim.two_cubes()
+    t = np.linspace(0.0, 2 * math.pi, n)
+    path = np.stack([1.5 + 2.2 * np.cos(t), 1.6 * np.sin(t),
+                     np.arctan2(1.6 * np.cos(t), -2.2 * np.sin(t)) + 0.2 * np.sin(3 * t)], -1)
+    keys = jax.random.split(jax.random.key(seed), n)
+    scans = [sim.simulate_scan(world.scene, world.T_world_laser(geometry.se2(*p)), profile, key=k) for p, k in zip(path, keys)]
+    d = relative_poses(path)
+    odo = d + np.random.default_rng(seed).normal(0, (0.03, 0.03, math.radians(1.5)), d.shape)
+    return jax.tree.map(lambda *a: jnp.stack(a), *scans), d, odo
+
+
+@pytest.mark.parametrize("profile", [SICK_1CM, URG_04LX], ids=lambda p: p.name)
+def test_pairwise_odometry_on_simulated_sequences(profile):
+    """Pairs of the foundation simulator's sequences (seeds 0–2, 120 pairs): ≥ 95 % within 1 cm /
+    0.2° of the true motion, normalised errors eᵀ Σ⁻¹ e near χ²(3) (URG-04LX with its profile's
+    noise model, ``PLICPConfig.for_profile``)."""
+    opts = {} if profile is SICK_1CM else {"range_noise": PLICPConfig.for_profile(profile).range_noise}
+    E, C, good = [], [], []
+    for seed in (0, 1, 2):
+        scans, d, odo = _simulated_run(profile, seed)
+        res = pairwise_odometry(scans, init=odo, chunk_size=64, **opts)
+        truth = geometry.SE2.from_xy_theta(*[jnp.asarray(v) for v in d.T])
+        E.append(np.asarray((truth.inverse() @ res.T).log()))
+        C.append(np.asarray(res.covariance))
+        good.append(np.asarray(res.result) == RESULTS.success)
+    e, cov, good = np.concatenate(E), np.concatenate(C), np.concatenate(good)
+    ok = (np.hypot(e[:, 0], e[:, 1]) <= 0.01) & (np.degrees(np.abs(e[:, 2])) <= 0.2)
+    nees = np.einsum("ni,nij,nj->n", e[good], np.linalg.inv(cov[good]), e[good])
+    median, trimmed = np.median(nees), np.mean(nees[nees < np.percentile(nees, 95)])
+    # measured: SICK geometry 100 %, NEES median 2.32, trimmed mean 2.51; URG-04LX 97.5 %, 2.95 and
+    # 3.34 (5.17 / 5.47 with one σ for all readings). χ²(3): the median of 120 draws lies in
+    # 1.74–3.0 (99 %), the mean below the 95th percentile ≈ 2.6; the URG-04LX stays ~1.25×
+    # over-confident (heading and x variances ~1.4× too small, y ~1.3× too large)
+    assert good.sum() >= 115 and ok.mean() >= 0.95, (good.sum(), ok.mean())
+    if profile is SICK_1CM:
+        assert 1.74 < median < 3.0 and 1.8 < trimmed < 3.2, (median, trimmed)
+    else:
+        assert 1.74 < median < 3.3 and 1.8 < trimmed < 3.8, (median, trimmed)
 
 
 def test_sequential_beats_pairwise_drift(sequence):
