@@ -126,6 +126,22 @@ def test_sequential_beats_pairwise_drift(sequence):
     assert end(sq) < 0.03 and end(pw) < 0.05 and end(sq) < end(chained_odo)
 
 
+def test_sequential_hausdorff_compiles_once(sequence, monkeypatch):
+    """Scan to keyframe with the Hausdorff matcher runs one match per scan, all with one compiled
+    program (a fresh jit per call recompiled for every scan: 5 s per scan, and on 200 Intel scans
+    XLA ran out of memory maps for the generated code)."""
+    from jfusion.registration import _hausdorff
+
+    traces = []
+    match = _hausdorff.match_hausdorff
+    monkeypatch.setattr(_hausdorff, "match_hausdorff", lambda *a, **k: (traces.append(1), match(*a, **k))[1])
+    scans, path, d, odo = sequence
+    seq = sequential_odometry(jax.tree.map(lambda v: v[:6], scans), init=odo[:5], method="hausdorff")
+    assert seq.matched.all() and len(traces) <= 1, len(traces)
+    err = relative_poses(seq.poses) - d[:5]
+    assert np.max(np.hypot(err[:, 0], err[:, 1])) < 0.05 and np.max(np.abs(err[:, 2])) < math.radians(1.0)
+
+
 @pytest.mark.parametrize("method", ["pl-icp", pytest.param("hausdorff", marks=pytest.mark.slow)])
 def test_match_scans_by_name_same_result_type(method):
     rng = np.random.default_rng(2)

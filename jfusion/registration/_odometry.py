@@ -136,19 +136,25 @@ def _plicp_one(scan1: LaserScan, scan2: LaserScan, x0, cfg: PLICPConfig) -> Regi
     return _plicp_one_fn(static)(dynamic, scan1, scan2, x0)
 
 
+@eqx.filter_jit
+def _hausdorff_vmapped(segments1, segments2, x0, options: dict) -> RegistrationResult2D:
+    """:func:`match_hausdorff` vmapped over pairs; one module-level jit, so that a sequence of
+    calls (scan to keyframe runs one per scan) compiles once per shape and option values."""
+    from ._hausdorff import match_hausdorff
+
+    def one(a, b, x):
+        return match_hausdorff(a, b, init=geometry.se2(x[0], x[1], x[2]), **options)
+
+    return jax.vmap(one)(segments1, segments2, x0)
+
+
 def _hausdorff_batch(scans1, scans2, x0, options) -> RegistrationResult2D:
     from ..lines import LineParams, extract_lines
-    from ._hausdorff import match_hausdorff
 
     params = options.pop("line_params", None)
     if params is None:
         params = LineParams(capacity=64 if scans1.ranges.shape[-1] > 360 else 32)
-    s1 = extract_lines(scans1, params)
-    s2 = extract_lines(scans2, params)
-    fn = eqx.filter_jit(
-        jax.vmap(lambda a, b, x: match_hausdorff(a, b, init=geometry.se2(x[0], x[1], x[2]), **options))
-    )
-    return fn(s1, s2, x0)
+    return _hausdorff_vmapped(extract_lines(scans1, params), extract_lines(scans2, params), x0, options)
 
 
 def _init_params(init, batch: tuple[int, ...], dtype) -> jnp.ndarray:
