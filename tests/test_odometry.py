@@ -198,6 +198,20 @@ def test_intel_smoke_cli_pipeline(shared_data, tmp_path):
     np.testing.assert_allclose(np.hypot(tum[:, 6], tum[:, 7]), 1.0, atol=1e-6)
 
 
+def test_intel_no_relation_in_range_keeps_the_outputs(shared_data, tmp_path):
+    """Relations that all fall outside the scans used: a clear error, after the trajectory, the
+    figures and the report (without the metric) are written."""
+    from jfusion.errors import DegenerateError
+    from jfusion.pipelines._odometry import run_odometry
+
+    log, rel = _intel(shared_data)
+    with pytest.raises(DegenerateError, match="none of the 2984 relations"):
+        run_odometry(log, out=tmp_path, relations=rel, max_scans=20, progress=False)
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["scans"] == 20 and "relations" not in rep
+    assert np.loadtxt(tmp_path / "trajectory.txt").shape == (20, 8)
+
+
 @pytest.mark.slow
 def test_intel_full_log_relations(shared_data, tmp_path):
     """The whole Intel log (13,631 scans, 2,984 relations), odometry vs matching vs pose graph."""

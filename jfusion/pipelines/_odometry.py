@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from ..errors import FormatError, InputError
+from ..errors import DegenerateError, FormatError, InputError
 
 __all__ = ["run_odometry", "write_tum"]
 
@@ -200,7 +200,9 @@ def run_odometry(
         the report (also written to ``out/report.json``).
 
     Raises:
-        FormatError: no usable laser messages; InputError: bad options.
+        FormatError: no usable laser messages; InputError: bad options; DegenerateError: no
+        relation falls within the scans used (the trajectory, the figures and the report without
+        the metric are written first).
     """
     from ..io import read_relations, relations_metric, stack_scans, write_json
     from ..registration import (
@@ -303,7 +305,11 @@ def run_odometry(
         **extra,
     }
     if rel is not None:
-        report["relations"] = _metric_dict(relations_metric(times, est, rel))
+        try:
+            report["relations"] = _metric_dict(relations_metric(times, est, rel))
+        except DegenerateError:  # no relation within the scans used: keep what was measured
+            write_json(out / "report.json", report)
+            raise
         if have_odo:
             report["odometry_relations"] = _metric_dict(relations_metric(times, odo, rel))
         if graph:
