@@ -6,6 +6,7 @@ registered suite reports rows with a reference and a ratio) is the slow test at 
 
 import importlib
 import json
+import os
 import subprocess
 import sys
 import time
@@ -85,6 +86,7 @@ def test_cli_json_and_header(tiny_suite, tmp_path, capsys):
     out = capsys.readouterr().out
     first = out.splitlines()[0]
     assert first.startswith("# jfusion bench --quick --suite tiny") and f"device: {bench.device_name()}" in first
+    assert first.endswith(f"malloc: {os.environ.get('GLIBC_TUNABLES') or 'default'}")
     header = out.splitlines()[1].split("|")
     assert [h.strip() for h in header] == ["name", "size", "jfusion_ms", "reference", "reference_ms", "ratio", "error", "device"]
     rows = json.loads(path.read_text())
@@ -94,9 +96,27 @@ def test_cli_json_and_header(tiny_suite, tmp_path, capsys):
         assert r["device"] == bench.device_name()
         meta = r["meta"]
         assert meta["quick"] is True and meta["suites"] == ["tiny"] and meta["device"] == bench.device_name()
-        assert {"jax", "jfusion", "date", "commit", "total_s", "suite_s", "device_count"} <= set(meta)
+        assert {"jax", "jfusion", "date", "commit", "total_s", "suite_s", "device_count", "malloc"} <= set(meta)
     assert rows[0]["ratio"] == pytest.approx(rows[0]["reference_ms"] / rows[0]["jfusion_ms"])
     assert rows[1]["reference_ms"] is None and rows[1]["ratio"] is None
+
+
+def test_bench_reruns_itself_with_huge_pages(monkeypatch):
+    """The console script re-runs ``jfusion bench`` once with glibc's hugetlb malloc tunable
+    (appended to any tunables already set), unless told not to, already set, or not on glibc."""
+    import platform
+
+    from jfusion._cli._bench import hugepage_env
+
+    monkeypatch.setattr(platform, "libc_ver", lambda: ("glibc", "2.36"))
+    env = hugepage_env(["bench", "--quick"], {"PATH": "/bin"})
+    assert env == {"PATH": "/bin", "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}
+    env = hugepage_env(["bench"], {"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"})
+    assert env["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
+    assert hugepage_env(["bench"], {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}) is None
+    assert hugepage_env(["bench", "--default-malloc"], {}) is None
+    monkeypatch.setattr(platform, "libc_ver", lambda: ("", ""))
+    assert hugepage_env(["bench"], {}) is None
 
 
 def test_cli_rejects_unknown_suite(tiny_suite, capsys):

@@ -94,8 +94,9 @@ def _ncc_rows(quick: bool) -> list[Row]:
     for k in (7, 11):
         ref = _CvNCC(k)
         single = jax.jit(lambda x, y, k=k: ncc(x, y, window=k).score)
-        t_j = time_ms(lambda: single(ja, jb), repeats=reps, warmup=2)
-        t_c = time_ms(lambda: ref(a, b), repeats=reps, warmup=2)
+        # sub-millisecond calls: the median of at least 0.3 s of calls each, not of a 10-30 ms burst
+        t_j = time_ms(lambda: single(ja, jb), repeats=reps, warmup=2, min_time_s=0.3)
+        t_c = time_ms(lambda: ref(a, b), repeats=reps, warmup=2, min_time_s=0.3)
         ours = np.asarray(single(ja, jb))
         cv, ok = ref(a, b)
         both = ok & (ours >= -1.0)
