@@ -101,24 +101,6 @@ def test_cli_json_and_header(tiny_suite, tmp_path, capsys):
     assert rows[1]["reference_ms"] is None and rows[1]["ratio"] is None
 
 
-def test_bench_reruns_itself_with_huge_pages(monkeypatch):
-    """The console script re-runs ``jfusion bench`` once with glibc's hugetlb malloc tunable
-    (appended to any tunables already set), unless told not to, already set, or not on glibc."""
-    import platform
-
-    from jfusion._cli._bench import hugepage_env
-
-    monkeypatch.setattr(platform, "libc_ver", lambda: ("glibc", "2.36"))
-    env = hugepage_env(["bench", "--quick"], {"PATH": "/bin"})
-    assert env == {"PATH": "/bin", "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}
-    env = hugepage_env(["bench"], {"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"})
-    assert env["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
-    assert hugepage_env(["bench"], {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}) is None
-    assert hugepage_env(["bench", "--default-malloc"], {}) is None
-    monkeypatch.setattr(platform, "libc_ver", lambda: ("", ""))
-    assert hugepage_env(["bench"], {}) is None
-
-
 def test_cli_rejects_unknown_suite(tiny_suite, capsys):
     assert main(["bench", "--suite", "nope"]) == 1
     assert "unknown suite" in capsys.readouterr().err

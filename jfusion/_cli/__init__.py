@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
 
 # Each module defines ``register(subparsers)``, adding its subcommand with ``set_defaults(func=...)``;
@@ -49,16 +48,3 @@ def main(argv: list[str] | None = None) -> int:
     except JfusionError as exc:
         print(f"jfusion {args.command}: error: {exc}", file=sys.stderr)
         return 1
-
-
-def run() -> None:
-    """The ``jfusion`` console script: :func:`main` on ``sys.argv``. ``jfusion bench`` first
-    re-runs itself once with huge pages for large allocations (see ``_bench.hugepage_env``)."""
-    argv = sys.argv[1:]
-    if argv[:1] == ["bench"]:
-        from ._bench import hugepage_env
-
-        env = hugepage_env(argv, os.environ)
-        if env is not None:
-            os.execve(sys.executable, [sys.executable, "-m", "jfusion._cli", *argv], env)
-    sys.exit(main(argv))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import subprocess
@@ -28,21 +27,7 @@ def register(sub) -> None:
     p.add_argument("--quick", action="store_true", help="short version (fewer sizes and repeats)")
     p.add_argument("--json", metavar="FILE", help="write the rows (and run metadata) as JSON")
     p.add_argument("--suite", action="append", help="run only this suite (repeatable)")
-    p.add_argument("--default-malloc", action="store_true",
-                   help="keep glibc's default allocator (by default the command re-runs itself once with "
-                        "GLIBC_TUNABLES=glibc.malloc.hugetlb=1: see the README on large batch outputs)")
     p.set_defaults(func=_run)
-
-
-def hugepage_env(argv: list[str], environ) -> dict | None:
-    """The environment in which ``jfusion bench`` re-runs itself: glibc's malloc asking for
-    transparent huge pages on large allocations (``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``), so that
-    a batched call's fresh output (79 MB for 64 NCC maps) costs hundreds of page faults instead of
-    19,201. ``None`` (run as is): ``--default-malloc``, not glibc, or the tunable already set."""
-    tunables = environ.get("GLIBC_TUNABLES", "")
-    if "--default-malloc" in argv or "glibc.malloc.hugetlb" in tunables or platform.libc_ver()[0] != "glibc":
-        return None
-    return {**environ, "GLIBC_TUNABLES": f"{tunables}:glibc.malloc.hugetlb=1" if tunables else "glibc.malloc.hugetlb=1"}
 
 
 def _commit() -> str | None:
