@@ -215,7 +215,7 @@ class PLICPConfig(eqx.Module):
     max_solver_steps: int = eqx.field(static=True, kw_only=True, default=3)
     tolerance: float = eqx.field(static=True, kw_only=True, default=1e-4)
     prior_sigma: tuple[float, float] | None = eqx.field(static=True, kw_only=True, default=None)
-    range_noise: tuple[float, float] | None = eqx.field(static=True, kw_only=True, default=None)
+    range_noise: tuple[float, ...] | None = eqx.field(static=True, kw_only=True, default=None)
     min_correspondences: int = eqx.field(static=True, kw_only=True, default=10)
     degeneracy_ratio: float = eqx.field(static=True, kw_only=True, default=0.02)
     degeneracy_window: int = eqx.field(static=True, kw_only=True, default=15)
