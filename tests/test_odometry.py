@@ -115,6 +115,33 @@ def test_pairwise_odometry_on_simulated_sequences(profile):
         assert 1.74 < median < 3.3 and 1.8 < trimmed < 3.8, (median, trimmed)
 
 
+def test_odometry_cli_on_a_simulated_urg_robotlaser_log(tmp_path):
+    """`jfusion odometry --sensor urg_04lx` on a ROBOTLASER1 log of 682-beam scans written from the
+    foundation simulator, with relations from the true poses: any CARMEN log, not only Intel's."""
+    from jfusion._cli import main
+    from jfusion.io import CarmenLaser, Relations, write_carmen, write_relations
+
+    scans, d, odo = _simulated_run(URG_04LX, 3)
+    truth, odom = compose_poses(d), compose_poses(odo)
+    t = 100.0 + 0.1 * np.arange(truth.shape[0])
+    recs = [CarmenLaser.from_scan(jax.tree.map(lambda v: v[i], scans), odom_pose=odom[i], ipc_timestamp=t[i], max_range=6.0)
+            for i in range(truth.shape[0])]
+    write_carmen(tmp_path / "urg.log", recs)
+    i, j = np.arange(0, 36), np.arange(5, 41)
+    z = relative_poses(truth[i], truth[j])
+    zeros = np.zeros_like(z)
+    write_relations(tmp_path / "urg.relations", Relations(t[i], t[j], np.c_[z[:, :2], zeros[:, 0]], np.c_[zeros[:, :2], z[:, 2]]))
+    out = tmp_path / "out"
+    argv = ["odometry", str(tmp_path / "urg.log"), "--relations", str(tmp_path / "urg.relations"), "--sensor", "urg_04lx",
+            "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["message"] == "ROBOTLASER1" and rep["beams"] == 682 and rep["sensor"] == "urg_04lx" and rep["scans"] == 41
+    r, o = rep["relations"], rep["odometry_relations"]
+    # measured: 0.0054 m / 0.12° over 36 relations 5 scans apart (odometry 0.095 m / 3.0°)
+    assert r["count"] == 36 and r["trans_mean_m"] < 0.015 and r["trans_mean_m"] < o["trans_mean_m"] / 4, (r, o)
+
+
 def test_sequential_beats_pairwise_drift(sequence):
     scans, path, d, odo = sequence
     seq = sequential_odometry(scans, init=odo, keyframe_distance=0.3)
