@@ -5,6 +5,7 @@ overlap), jit == eager, vmap == loop, gradient safety, and a scipy cKDTree point
 import dataclasses
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -194,9 +195,13 @@ def test_for_profile_takes_the_sensor_noise_model():
         PLICPConfig.for_profile("lms_291")
     with pytest.raises(InputError, match="noise_abs"):
         PLICPConfig.for_profile(SensorProfile(**{**SICK_PLS.__dict__, "noise_abs": 0.0}))
-    for bad in ((0.01, 0.0, 1.0), (0.01, 0.01, 0.0), (0.0, 0.01), (0.01,)):
+    for bad in ((0.01, 0.0, 1.0), (0.01, 0.01, 0.0), (0.0, 0.01), (0.01,), 0.01, [0.01, "x"]):
         with pytest.raises(InputError, match="range_noise"):
             PLICPConfig(range_noise=bad)
+    # sequences become tuples: static fields are hashed by jit and the compiled-function caches
+    cfg = PLICPConfig(range_noise=[0.01, 0.01], prior_sigma=np.array([0.1, 0.05]))
+    assert cfg.range_noise == (0.01, 0.01) and cfg.prior_sigma == (0.1, 0.05)
+    assert isinstance(hash(eqx.partition(cfg, eqx.is_array)[1]), int)  # the key of the compiled-call caches
 
 
 def test_truncation_factors_match_scipy():

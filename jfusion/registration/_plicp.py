@@ -226,6 +226,17 @@ class PLICPConfig(eqx.Module):
         kw_only=True, default=optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=SmallNormal())
     )
 
+    def __post_init__(self):
+        # static fields are hashed by jit and by the compiled-function caches: tuples, not lists or arrays
+        for name in ("prior_sigma", "range_noise"):
+            value = getattr(self, name)
+            if value is not None:
+                try:
+                    value = tuple(float(v) for v in value)
+                except (TypeError, ValueError):
+                    raise InputError(f"{name}: expected a tuple of numbers, got {value!r}") from None
+                object.__setattr__(self, name, value)
+
     def __check_init__(self):
         if not self.max_correspondence_distance > 0:
             raise InputError(f"max_correspondence_distance: must be > 0, got {self.max_correspondence_distance}")
