@@ -55,7 +55,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .errors import InputError, check_array
 from .geometry import SE2
-from .scan import PROFILES, LaserScan, SensorProfile
+from .scan import LaserScan, SensorProfile, profile_named
 
 __all__ = [
     "LineParams",
@@ -166,12 +166,7 @@ class LineParams:
         Raises:
             InputError: an unknown profile name.
         """
-        if isinstance(profile, str):
-            if profile not in PROFILES:
-                raise InputError(f"profile: no sensor profile named {profile!r}; known: {sorted(PROFILES)}")
-            profile = PROFILES[profile]
-        if not isinstance(profile, SensorProfile):
-            raise InputError(f"profile: expected a SensorProfile or its name, got {type(profile).__name__}")
+        profile = profile_named(profile)
         noise_rel = profile.noise_rel if math.isfinite(profile.noise_knee) else 0.0
         base = dict(noise_abs=profile.noise_abs, noise_rel=noise_rel, capacity=32 if profile.n_beams <= 360 else 64)
         tuned = {

@@ -24,6 +24,7 @@ __all__ = [
     "SICK_PLS",
     "URG_04LX",
     "PROFILES",
+    "profile_named",
     "Rig",
 ]
 
@@ -197,6 +198,21 @@ URG_04LX = SensorProfile(
 48×42 mm at 5 m (System 3's seed)."""
 
 PROFILES = {p.name: p for p in (SICK_PLS, URG_04LX)}
+
+
+def profile_named(profile: SensorProfile | str, *, what: str = "profile") -> SensorProfile:
+    """``profile`` itself, or the :data:`PROFILES` entry of that name.
+
+    Raises:
+        InputError: an unknown name, or neither a name nor a :class:`SensorProfile`.
+    """
+    if isinstance(profile, str):
+        if profile not in PROFILES:
+            raise InputError(f"{what}: no sensor profile named {profile!r}; known: {sorted(PROFILES)}")
+        return PROFILES[profile]
+    if not isinstance(profile, SensorProfile):
+        raise InputError(f"{what}: expected a SensorProfile or its name, got {type(profile).__name__}")
+    return profile
 
 
 class Rig(eqx.Module):

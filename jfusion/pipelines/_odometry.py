@@ -213,7 +213,7 @@ def run_odometry(
         relative_poses,
         sequential_odometry,
     )
-    from ..scan import PROFILES
+    from ..scan import profile_named
 
     if matcher not in MATCHERS:
         raise InputError(f"matcher: expected one of {list(MATCHERS)}, got {matcher!r}")
@@ -227,8 +227,8 @@ def run_odometry(
         raise InputError(f"map_radius: a radius > 0 (m) of the scan-to-map mode, got {map_radius!r} with mode {mode!r}")
     if graph and (mode != "sequential" or matcher != "pl-icp"):
         raise InputError("--graph needs the sequential mode and the pl-icp matcher (loop closures are verified by PL-ICP)")
-    if sensor is not None and sensor not in PROFILES:
-        raise InputError(f"sensor: no sensor profile named {sensor!r}; known: {sorted(PROFILES)}")
+    if sensor is not None:
+        profile_named(sensor, what="sensor")
     if max_scans is not None and max_scans < 2:
         raise InputError(f"max_scans: need at least 2, got {max_scans}")
     out = pathlib.Path(out)

@@ -92,7 +92,7 @@ from .._smallops import gram as _gram
 from ..losses import AbstractLoss, HuberLoss
 from ..errors import InputError
 from ..kernels._fusion import fusion_barrier
-from ..scan import PROFILES, LaserScan, SensorProfile
+from ..scan import LaserScan, SensorProfile, profile_named
 from ._result import RESULTS, RegistrationResult2D
 
 __all__ = ["PLICPConfig", "ReferenceLines", "SmallNormal", "plicp", "plicp_batch", "reference_lines"]
@@ -277,12 +277,7 @@ class PLICPConfig(eqx.Module):
         Raises:
             InputError: an unknown profile name, or a noiseless profile (``noise_abs`` = 0).
         """
-        if isinstance(profile, str):
-            if profile not in PROFILES:
-                raise InputError(f"profile: no sensor profile named {profile!r}; known: {sorted(PROFILES)}")
-            profile = PROFILES[profile]
-        if not isinstance(profile, SensorProfile):
-            raise InputError(f"profile: expected a SensorProfile or its name, got {type(profile).__name__}")
+        profile = profile_named(profile)
         if not profile.noise_abs > 0:
             raise InputError(f"profile {profile.name!r}: noise_abs must be > 0 for a noise model, got {profile.noise_abs}")
         if profile.noise_rel > 0 and math.isfinite(profile.noise_knee):
