@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jfusion.errors import InputError, ShapeError
-from jfusion.kernels import NO_EVIDENCE, ncc
+from jfusion.errors import DTypeError, InputError, ShapeError
+from jfusion.kernels import NO_EVIDENCE, ncc, ncc_batch
 
 H, W = 30, 40
 
@@ -193,6 +193,33 @@ def test_vmap_rule_masks_mixed_axes_and_gradients():
         assert np.abs(g).max() > 0
         np.testing.assert_allclose(np.asarray(vg[i]), g, atol=1e-10)
         np.testing.assert_allclose(np.asarray(gv[i]), g, atol=1e-10)
+
+
+def test_ncc_batch_equals_vmap_and_reuses_its_output():
+    """``ncc_batch`` gives ``vmap(ncc)``'s scores (plain and masked), and with ``out`` writes them into
+    that buffer (donated: the array passed is consumed)."""
+    pairs = [_pair(s) for s in range(3)]
+    A = jnp.asarray(np.stack([p[0] for p in pairs]))
+    B = jnp.asarray(np.stack([p[1] for p in pairs]))
+    M = jnp.asarray(np.random.default_rng(3).random(A.shape) > 0.2)
+    vm = jax.vmap(lambda a, b: ncc(a, b, window=5).score)(A, B)
+    vmm = jax.vmap(lambda a, b, m: ncc(a, b, window=5, valid=m).score)(A, B, M)
+    first = ncc_batch(A, B, window=5).score
+    np.testing.assert_array_equal(np.asarray(first), np.asarray(vm))
+    buf = jnp.full(A.shape, 7.0, A.dtype)
+    again = ncc_batch(A, B, window=5, valid=M, out=buf).score
+    np.testing.assert_array_equal(np.asarray(again), np.asarray(vmm))
+    assert buf.is_deleted()  # its buffer now holds the scores
+    with pytest.raises(ShapeError, match="out"):
+        ncc_batch(A, B, window=5, out=jnp.zeros(A.shape[1:], A.dtype))
+    with pytest.raises(DTypeError, match="out"):
+        ncc_batch(A, B, window=5, out=jnp.zeros(A.shape, jnp.float32 if A.dtype == jnp.float64 else jnp.float64))
+    with pytest.raises(InputError, match="own"):
+        ncc_batch(A, B, window=5, out=A)
+    with pytest.raises(ShapeError, match="a/b"):
+        ncc_batch(A[0], B[0])
+    with pytest.raises(InputError, match="window"):
+        ncc_batch(A, B, window=4)
 
 
 def test_bad_inputs_raise():

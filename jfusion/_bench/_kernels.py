@@ -2,7 +2,8 @@
 
 Rows (float32 throughout, OpenCV pinned to one thread as a plain user call would run it beside XLA):
 
-* ``ncc WxW`` single pair and ``ncc WxW batch64`` (lax.map and vmap both measured) against the
+* ``ncc WxW`` single pair and ``ncc WxW batch64`` (lax.map, vmap and ``ncc_batch`` into the
+  previous call's output measured, the fastest reported) against the
   OpenCV box-filter NCC (``cv2.sepFilter2D`` sums + cv2 arithmetic), error = max |ΔNCC| where both
   have evidence (same zero-border window statistics);
 * ``warp only`` (same per-pixel map) against ``cv2.remap``;
@@ -82,7 +83,7 @@ def _ncc_rows(quick: bool) -> list[Row]:
     import jax
     from jax import lax
 
-    from ..kernels import ncc
+    from ..kernels import ncc, ncc_batch
 
     reps = 10 if quick else 30
     batch = 64
@@ -108,8 +109,16 @@ def _ncc_rows(quick: bool) -> list[Row]:
         by_map = jax.jit(lambda X, Y, k=k: lax.map(lambda xy: ncc(xy[0], xy[1], window=k).score, (X, Y)))
         by_vmap = jax.jit(lambda X, Y, k=k: jax.vmap(lambda x, y: ncc(x, y, window=k).score)(X, Y))
         br = 2 if quick else 5
-        t_map = time_ms(lambda: by_map(jA, jB), repeats=br, warmup=1) / batch
-        t_vmap = time_ms(lambda: by_vmap(jA, jB), repeats=br, warmup=1) / batch
+        t_map = time_ms(lambda: by_map(jA, jB), repeats=br, warmup=1, min_time_s=0.5) / batch
+        t_vmap = time_ms(lambda: by_vmap(jA, jB), repeats=br, warmup=1, min_time_s=0.5) / batch
+        # ncc_batch into the previous call's buffer (the OpenCV loop writes into a preallocated array too)
+        state = {"out": ncc_batch(jA, jB, window=k).score}
+
+        def into(k=k):
+            state["out"] = ncc_batch(jA, jB, window=k, out=state["out"]).score
+            return state["out"]
+
+        t_into = time_ms(into, repeats=br, warmup=1, min_time_s=0.5) / batch
         out = np.empty((batch, H, W), np.float32)
 
         def cv_batch():
@@ -118,18 +127,21 @@ def _ncc_rows(quick: bool) -> list[Row]:
             return out
 
         t_cb = time_ms(cv_batch, repeats=br, warmup=1) / batch
-        best, how = (t_map, "lax.map") if t_map <= t_vmap else (t_vmap, "vmap")
-        faults = _minor_faults(lambda: by_map(jA, jB) if how == "lax.map" else by_vmap(jA, jB))
-        res = np.asarray(by_map(jA, jB) if how == "lax.map" else by_vmap(jA, jB))
+        runs = {"lax.map": (t_map, lambda: by_map(jA, jB)), "vmap": (t_vmap, lambda: by_vmap(jA, jB)),
+                "ncc_batch(out=)": (t_into, into)}
+        how = min(runs, key=lambda name: runs[name][0])
+        best, call = runs[how]
+        faults = _minor_faults(call)
+        res = np.asarray(call())
         okb = np.stack([ref(A[i], B[i])[1] for i in (0, batch - 1)])
         sel = np.stack([res[0], res[-1]])
         cvs = np.stack([ref(A[i], B[i])[0] for i in (0, batch - 1)])
         m = okb & (sel >= -1.0)
         errb = float(np.max(np.abs(sel[m] - cvs[m])))
         rows.append(Row(f"ncc {k}x{k} batch{batch}", f"{batch}x{W}x{H} (per pair)", best, "OpenCV box-filter NCC, loop", t_cb, errb,
-                        notes=f"{how} faster: lax.map {t_map:.3f} ms/pair, vmap {t_vmap:.3f} ms/pair; "
-                              f"{faults} page faults per call on its fresh {batch * H * W * 4 / 1e6:.0f} MB output "
-                              f"(see README: GLIBC_TUNABLES=glibc.malloc.hugetlb=1)"))
+                        notes=f"{how} fastest: lax.map {t_map:.3f} ms/pair, vmap {t_vmap:.3f}, ncc_batch into the "
+                              f"previous output {t_into:.3f}; {faults} page faults per call of {how} "
+                              f"({batch * H * W * 4 / 1e6:.0f} MB output; see README on large batch outputs)"))
     return rows
 
 

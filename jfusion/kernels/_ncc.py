@@ -24,6 +24,8 @@ score straight into the batch output), since a vmapped NCC materialises the five
 every pair at once (400 MB for 64 pairs) and ran 4–5× slower per pair than a ``lax.map``; on other
 backends ``vmap`` vectorises as usual (``lax.platform_dependent``). Derivatives (``jax.grad``,
 ``vmap`` of them) go through the plain vectorised form (a ``custom_jvp``), so they are unchanged.
+:func:`ncc_batch` writes the same loop's scores into a donated output buffer: a fresh 79 MB batch
+output costs 19,201 page faults per call on a Linux CPU, a reused one ~2,500 (the temporaries).
 
 Based on: J. P. Lewis, "Fast Normalized Cross-Correlation" (1995), box-filter form; OpenCV
 ``matchTemplate`` ``TM_CCOEFF_NORMED``.
@@ -39,11 +41,11 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float
 
-from ..errors import InputError, ShapeError
+from ..errors import DTypeError, InputError, ShapeError
 from ._fusion import fusion_barrier
 from ._sample import _float_image
 
-__all__ = ["NCCResult", "ncc", "NO_EVIDENCE"]
+__all__ = ["NCCResult", "ncc", "ncc_batch", "NO_EVIDENCE"]
 
 NO_EVIDENCE = -2.0
 """Value of :attr:`NCCResult.score` where the NCC has no evidence (outside [−1, 1])."""
@@ -95,17 +97,21 @@ def _level(x, m):
     return jnp.where(cnt > 0, jnp.sum(jnp.where(ms, xs, 0.0)) / jnp.maximum(cnt, 1), 0.0)
 
 
+def _check_options(window, min_valid):
+    if not isinstance(window, int) or window < 3 or window % 2 == 0:
+        raise InputError(f"window: must be an odd integer ≥ 3, got {window!r}")
+    if min_valid is not None and not (1 <= min_valid <= window * window):
+        raise InputError(f"min_valid: must be in [1, {window * window}], got {min_valid}")
+
+
 def _check(a, b, window, valid, min_valid):
     a = _float_image(a, "a")
     b = _float_image(b, "b")
     if a.ndim != 2 or a.shape != b.shape:
         raise ShapeError(f"a/b: expected two (H, W) images of the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
-    if not isinstance(window, int) or window < 3 or window % 2 == 0:
-        raise InputError(f"window: must be an odd integer ≥ 3, got {window!r}")
+    _check_options(window, min_valid)
     if valid is not None and tuple(valid.shape) != tuple(a.shape):
         raise ShapeError(f"valid: expected shape {tuple(a.shape)}, got {tuple(valid.shape)}")
-    if min_valid is not None and not (1 <= min_valid <= window * window):
-        raise InputError(f"min_valid: must be in [1, {window * window}], got {min_valid}")
     dtype = jnp.result_type(a.dtype, b.dtype)
     return a.astype(dtype), b.astype(dtype)
 
@@ -152,6 +158,84 @@ def ncc(
         score = _batched(window, need, False)(a, b, var_floor)
     else:
         score = _batched(window, need, True)(a, b, var_floor, valid.astype(bool))
+    return NCCResult(score=score)
+
+
+@functools.partial(jax.jit, static_argnames=("window", "need"), donate_argnames=("out",))
+def _ncc_into(out, a, b, valid, var_floor, *, window: int, need: int):
+    masked = valid is not None
+
+    def plain(*args, materialise=True):
+        return _score(*args[:3], args[3] if masked else None, k=window, need=need, materialise=materialise)
+
+    args = (a, b, var_floor) + ((valid,) if masked else ())
+    batched = (True, True, False) + ((True,) if masked else ())
+
+    def sequential(out, *args):  # CPU: one pair after the other, into the donated buffer
+        return _pairwise_loop(plain, out, args, batched)
+
+    def vectorised(out, *args):  # other backends: as vmap; XLA may still reuse the donated buffer
+        return jax.vmap(plain, in_axes=tuple(0 if bt else None for bt in batched))(*args)
+
+    return lax.platform_dependent(out, *args, cpu=sequential, default=vectorised)
+
+
+def ncc_batch(
+    a: Float[Array, "n h w"],
+    b: Float[Array, "n h w"],
+    *,
+    window: int = 7,
+    valid: Bool[Array, "n h w"] | None = None,
+    var_floor: float = 1e-4,
+    min_valid: int | None = None,
+    out: Float[Array, "n h w"] | None = None,
+) -> NCCResult:
+    """:func:`ncc` of N image pairs, into a reusable output: for batches evaluated again and again.
+
+    ``jax.vmap(ncc)`` returns a fresh (N, H, W) array per call, and on a Linux CPU the first touch
+    of a fresh allocation that large costs a page fault per 4 kB (19,201 per call for 64 maps of
+    640×480, ~0.4 ms per pair). With ``out`` — an array of the scores' shape and dtype that the
+    caller no longer needs, such as the previous call's ``score`` — the scores are written into
+    its buffer (donated: ``out`` must not be used afterwards, nor be ``a``, ``b`` or ``valid``).
+    The pairs run one after the other, as under ``vmap`` on a CPU; the scores equal ``ncc``'s.
+
+    Args:
+        a, b: (N, H, W) images.
+        window, valid, var_floor, min_valid: as for :func:`ncc` (``valid`` batched like the images).
+        out: ``None`` (a new array) or the (N, H, W) buffer to write into.
+
+    Returns:
+        :class:`NCCResult` with (N, H, W) ``score``.
+
+    Raises:
+        ShapeError: images of different or non-(N, H, W) shapes, ``valid`` or ``out`` of another
+            shape; DTypeError: ``out`` of another dtype than the scores; InputError: as :func:`ncc`,
+            or ``out`` is one of the inputs.
+
+    Example:
+        >>> res = ncc_batch(images1, warped2)
+        >>> res = ncc_batch(images1, warped3, out=res.score)   # reuses the buffer
+    """
+    a = _float_image(a, "a")
+    b = _float_image(b, "b")
+    if a.ndim != 3 or a.shape != b.shape:
+        raise ShapeError(f"a/b: expected two (N, H, W) batches of the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
+    _check_options(window, min_valid)
+    if valid is not None and tuple(valid.shape) != tuple(a.shape):
+        raise ShapeError(f"valid: expected shape {tuple(a.shape)}, got {tuple(valid.shape)}")
+    dtype = jnp.result_type(a.dtype, b.dtype)
+    if out is None:
+        out = jnp.zeros(a.shape, dtype)
+    else:
+        if any(out is x for x in (a, b, valid)):
+            raise InputError("out: must be a buffer of its own, not one of the inputs (it is overwritten)")
+        if tuple(out.shape) != tuple(a.shape):
+            raise ShapeError(f"out: expected shape {tuple(a.shape)}, got {tuple(out.shape)}")
+        if out.dtype != dtype:
+            raise DTypeError(f"out: expected dtype {dtype}, got {out.dtype}")
+    need = (window * window + 1) // 2 if min_valid is None else min_valid
+    score = _ncc_into(out, a.astype(dtype), b.astype(dtype), None if valid is None else valid.astype(bool),
+                      jnp.asarray(var_floor, dtype), window=window, need=need)
     return NCCResult(score=score)
 
 
@@ -203,6 +287,17 @@ def _score(
     return score
 
 
+def _pairwise_loop(plain, out, args, in_batched):
+    """Score pair i of the batch into row i of ``out``, one pair after the other (the loop's
+    output is materialised anyway: each score is written straight into it)."""
+
+    def body(i, out):
+        item = [lax.dynamic_index_in_dim(x, i, 0, keepdims=False) if bt else x for x, bt in zip(args, in_batched)]
+        return lax.dynamic_update_index_in_dim(out, plain(*item, materialise=False), i, 0)
+
+    return lax.fori_loop(0, out.shape[0], body, out)
+
+
 @functools.cache
 def _batched(k: int, need: int, masked: bool):
     """``score(a, b, var_floor[, m])`` with a batching rule that loops over the pairs on a CPU and
@@ -219,13 +314,8 @@ def _batched(k: int, need: int, masked: bool):
     @core.def_vmap
     def _rule(axis_size, in_batched, *args):
         def sequential(*args):
-            # the loop's output is materialised anyway: each score is written straight into it
-            def body(i, out):
-                item = [lax.dynamic_index_in_dim(x, i, 0, keepdims=False) if bt else x
-                        for x, bt in zip(args, in_batched)]
-                return lax.dynamic_update_index_in_dim(out, plain(*item, materialise=False), i, 0)
-
-            return lax.fori_loop(0, axis_size, body, jnp.zeros((axis_size, *args[0].shape[-2:]), args[0].dtype))
+            init = jnp.zeros((axis_size, *args[0].shape[-2:]), args[0].dtype)
+            return _pairwise_loop(plain, init, args, in_batched)
 
         def vectorised(*args):
             return jax.vmap(plain, in_axes=tuple(0 if bt else None for bt in in_batched))(*args)
