@@ -197,7 +197,8 @@ def ncc_batch(
     640×480, ~0.4 ms per pair). With ``out`` — an array of the scores' shape and dtype that the
     caller no longer needs, such as the previous call's ``score`` — the scores are written into
     its buffer (donated: ``out`` must not be used afterwards, nor be ``a``, ``b`` or ``valid``).
-    The pairs run one after the other, as under ``vmap`` on a CPU; the scores equal ``ncc``'s.
+    The pairs run one after the other, as under ``vmap`` on a CPU; the scores equal ``ncc``'s. For
+    derivatives use ``jax.vmap(ncc)`` (its gradients are the tested ones).
 
     Args:
         a, b: (N, H, W) images.
