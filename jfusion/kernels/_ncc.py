@@ -97,21 +97,18 @@ def _level(x, m):
     return jnp.where(cnt > 0, jnp.sum(jnp.where(ms, xs, 0.0)) / jnp.maximum(cnt, 1), 0.0)
 
 
-def _check_options(window, min_valid):
-    if not isinstance(window, int) or window < 3 or window % 2 == 0:
-        raise InputError(f"window: must be an odd integer ≥ 3, got {window!r}")
-    if min_valid is not None and not (1 <= min_valid <= window * window):
-        raise InputError(f"min_valid: must be in [1, {window * window}], got {min_valid}")
-
-
-def _check(a, b, window, valid, min_valid):
+def _check(a, b, window, valid, min_valid, *, batch: bool = False):
     a = _float_image(a, "a")
     b = _float_image(b, "b")
-    if a.ndim != 2 or a.shape != b.shape:
-        raise ShapeError(f"a/b: expected two (H, W) images of the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
-    _check_options(window, min_valid)
+    if a.ndim != 2 + batch or a.shape != b.shape:
+        what = "(N, H, W) batches" if batch else "(H, W) images"
+        raise ShapeError(f"a/b: expected two {what} of the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
+    if not isinstance(window, int) or window < 3 or window % 2 == 0:
+        raise InputError(f"window: must be an odd integer ≥ 3, got {window!r}")
     if valid is not None and tuple(valid.shape) != tuple(a.shape):
         raise ShapeError(f"valid: expected shape {tuple(a.shape)}, got {tuple(valid.shape)}")
+    if min_valid is not None and not (1 <= min_valid <= window * window):
+        raise InputError(f"min_valid: must be in [1, {window * window}], got {min_valid}")
     dtype = jnp.result_type(a.dtype, b.dtype)
     return a.astype(dtype), b.astype(dtype)
 
@@ -164,20 +161,8 @@ def ncc(
 @functools.partial(jax.jit, static_argnames=("window", "need"), donate_argnames=("out",))
 def _ncc_into(out, a, b, valid, var_floor, *, window: int, need: int):
     masked = valid is not None
-
-    def plain(*args, materialise=True):
-        return _score(*args[:3], args[3] if masked else None, k=window, need=need, materialise=materialise)
-
     args = (a, b, var_floor) + ((valid,) if masked else ())
-    batched = (True, True, False) + ((True,) if masked else ())
-
-    def sequential(out, *args):  # CPU: one pair after the other, into the donated buffer
-        return _pairwise_loop(plain, out, args, batched)
-
-    def vectorised(out, *args):  # other backends: as vmap; XLA may still reuse the donated buffer
-        return jax.vmap(plain, in_axes=tuple(0 if bt else None for bt in batched))(*args)
-
-    return lax.platform_dependent(out, *args, cpu=sequential, default=vectorised)
+    return _over_pairs(_plain(window, need, masked), out, args, (True, True, False) + ((True,) if masked else ()))
 
 
 def ncc_batch(
@@ -217,14 +202,8 @@ def ncc_batch(
         >>> res = ncc_batch(images1, warped2)
         >>> res = ncc_batch(images1, warped3, out=res.score)   # reuses the buffer
     """
-    a = _float_image(a, "a")
-    b = _float_image(b, "b")
-    if a.ndim != 3 or a.shape != b.shape:
-        raise ShapeError(f"a/b: expected two (N, H, W) batches of the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
-    _check_options(window, min_valid)
-    if valid is not None and tuple(valid.shape) != tuple(a.shape):
-        raise ShapeError(f"valid: expected shape {tuple(a.shape)}, got {tuple(valid.shape)}")
-    dtype = jnp.result_type(a.dtype, b.dtype)
+    a, b = _check(a, b, window, valid, min_valid, batch=True)
+    dtype = a.dtype
     if out is None:
         out = jnp.zeros(a.shape, dtype)
     else:
@@ -235,8 +214,8 @@ def ncc_batch(
         if out.dtype != dtype:
             raise DTypeError(f"out: expected dtype {dtype}, got {out.dtype}")
     need = (window * window + 1) // 2 if min_valid is None else min_valid
-    score = _ncc_into(out, a.astype(dtype), b.astype(dtype), None if valid is None else valid.astype(bool),
-                      jnp.asarray(var_floor, dtype), window=window, need=need)
+    score = _ncc_into(out, a, b, None if valid is None else valid.astype(bool), jnp.asarray(var_floor, dtype),
+                      window=window, need=need)
     return NCCResult(score=score)
 
 
@@ -288,15 +267,31 @@ def _score(
     return score
 
 
-def _pairwise_loop(plain, out, args, in_batched):
-    """Score pair i of the batch into row i of ``out``, one pair after the other (the loop's
-    output is materialised anyway: each score is written straight into it)."""
+def _plain(k: int, need: int, masked: bool):
+    """``plain(a, b, var_floor[, m], materialise=True)``: the score of one pair."""
 
-    def body(i, out):
-        item = [lax.dynamic_index_in_dim(x, i, 0, keepdims=False) if bt else x for x, bt in zip(args, in_batched)]
-        return lax.dynamic_update_index_in_dim(out, plain(*item, materialise=False), i, 0)
+    def plain(*args, materialise=True):
+        return _score(*args[:3], args[3] if masked else None, k=k, need=need, materialise=materialise)
 
-    return lax.fori_loop(0, out.shape[0], body, out)
+    return plain
+
+
+def _over_pairs(plain, out, args, in_batched):
+    """The scores of a batch of pairs (``args`` batched on axis 0 where ``in_batched``). On a CPU,
+    pair i after pair i − 1, each written straight into row i of ``out`` (a loop carry, so a
+    donated ``out`` is written in place); on other backends ``vmap`` (``out`` only gives the shape)."""
+
+    def sequential(out, *args):
+        def body(i, out):
+            item = [lax.dynamic_index_in_dim(x, i, 0, keepdims=False) if bt else x for x, bt in zip(args, in_batched)]
+            return lax.dynamic_update_index_in_dim(out, plain(*item, materialise=False), i, 0)
+
+        return lax.fori_loop(0, out.shape[0], body, out)
+
+    def vectorised(out, *args):
+        return jax.vmap(plain, in_axes=tuple(0 if bt else None for bt in in_batched))(*args)
+
+    return lax.platform_dependent(out, *args, cpu=sequential, default=vectorised)
 
 
 @functools.cache
@@ -304,9 +299,7 @@ def _batched(k: int, need: int, masked: bool):
     """``score(a, b, var_floor[, m])`` with a batching rule that loops over the pairs on a CPU and
     a JVP through the plain (vectorisable) form."""
 
-    def plain(*args, materialise=True):
-        a, b, var_floor = args[:3]
-        return _score(a, b, var_floor, args[3] if masked else None, k=k, need=need, materialise=materialise)
+    plain = _plain(k, need, masked)
 
     @jax.custom_batching.custom_vmap
     def core(*args):
@@ -314,14 +307,8 @@ def _batched(k: int, need: int, masked: bool):
 
     @core.def_vmap
     def _rule(axis_size, in_batched, *args):
-        def sequential(*args):
-            init = jnp.zeros((axis_size, *args[0].shape[-2:]), args[0].dtype)
-            return _pairwise_loop(plain, init, args, in_batched)
-
-        def vectorised(*args):
-            return jax.vmap(plain, in_axes=tuple(0 if bt else None for bt in in_batched))(*args)
-
-        return lax.platform_dependent(*args, cpu=sequential, default=vectorised), True
+        out = jnp.zeros((axis_size, *args[0].shape[-2:]), args[0].dtype)
+        return _over_pairs(plain, out, args, in_batched), True
 
     @jax.custom_jvp
     def score(*args):
