@@ -19,13 +19,17 @@ coarse mean (of every 16th pixel) before the sums so that float32 sums of square
 precision. The window counts are products of per-row and per-column counts, n = n_r n_c, so the
 score needs no per-pixel division for them.
 
-**Batches**: under ``vmap`` on a CPU the pairs run one after the other (a loop that writes each
-score straight into the batch output), since a vmapped NCC materialises the five window sums of
+**Batches**: under ``vmap`` on a CPU the pairs run one after the other (a loop that copies each
+pair's score into the batch output), since a vmapped NCC materialises the five window sums of
 every pair at once (400 MB for 64 pairs) and ran 4–5× slower per pair than a ``lax.map``; on other
 backends ``vmap`` vectorises as usual (``lax.platform_dependent``). Derivatives (``jax.grad``,
 ``vmap`` of them) go through the plain vectorised form (a ``custom_jvp``), so they are unchanged.
 :func:`ncc_batch` writes the same loop's scores into a donated output buffer: a fresh 79 MB batch
 output costs 19,201 page faults per call on a Linux CPU, a reused one ~2,500 (the temporaries).
+The loop is memory-bound: per 640×480 pair it moves ~21 MB (the five-channel intermediate, 6.2 MB
+written and read again, is most of it; writing it alone takes 0.25 ms of the 0.63 for 7×7), and
+tiling the pair into row bands to keep that intermediate in cache lost more to XLA's per-fusion
+overhead than it saved (tried: dynamic and static bands of 16–240 rows, 0–60 % slower).
 
 Based on: J. P. Lewis, "Fast Normalized Cross-Correlation" (1995), box-filter form; OpenCV
 ``matchTemplate`` ``TM_CCOEFF_NORMED``.
@@ -221,10 +225,13 @@ def ncc_batch(
 
 def _score(
     a: Float[Array, "h w"], b: Float[Array, "h w"], var_floor: Float[Array, ""], m: Bool[Array, "h w"] | None,
-    *, k: int, need: int, materialise: bool,
+    *, k: int, need: int,
 ) -> Float[Array, "h w"]:
-    """The score of one pair (see :func:`ncc`); ``m`` is the valid mask or None. ``materialise``:
-    put the score behind a fusion barrier (for consumers that read it several times)."""
+    """The score of one pair (see :func:`ncc`); ``m`` is the valid mask or None. The score is
+    materialised (a fusion barrier): consumers (thresholds, 3×3 counts) must not each recompute
+    the horizontal pass, and in the CPU batch loop the barrier keeps the score a fusion of its own,
+    which XLA runs on all threads, whereas fused into the loop's in-place update it ran on one
+    (640×480, 2 cores: 0.70 → 0.63 ms per pair for 7×7, 0.91 → 0.75 for 11×11)."""
     r = k // 2
     h, w = a.shape
     dtype = a.dtype
@@ -261,17 +268,15 @@ def _score(
     ok = has_n & (var_a > var_floor) & (var_b > var_floor)
     val = cov * lax.rsqrt(jnp.where(ok, var_a * var_b, 1.0))
     score = jnp.where(ok, jnp.clip(val, -1.0, 1.0), jnp.asarray(NO_EVIDENCE, dtype))
-    if materialise:
-        # consumers (thresholds, 3×3 counts) must not each recompute the horizontal pass
-        (score,) = fusion_barrier(score)
+    (score,) = fusion_barrier(score)
     return score
 
 
 def _plain(k: int, need: int, masked: bool):
-    """``plain(a, b, var_floor[, m], materialise=True)``: the score of one pair."""
+    """``plain(a, b, var_floor[, m])``: the score of one pair."""
 
-    def plain(*args, materialise=True):
-        return _score(*args[:3], args[3] if masked else None, k=k, need=need, materialise=materialise)
+    def plain(*args):
+        return _score(*args[:3], args[3] if masked else None, k=k, need=need)
 
     return plain
 
@@ -284,7 +289,7 @@ def _over_pairs(plain, out, args, in_batched):
     def sequential(out, *args):
         def body(i, out):
             item = [lax.dynamic_index_in_dim(x, i, 0, keepdims=False) if bt else x for x, bt in zip(args, in_batched)]
-            return lax.dynamic_update_index_in_dim(out, plain(*item, materialise=False), i, 0)
+            return lax.dynamic_update_index_in_dim(out, plain(*item), i, 0)
 
         return lax.fori_loop(0, out.shape[0], body, out)
 
