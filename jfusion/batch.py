@@ -447,7 +447,10 @@ def consistency(
             rig. All three are shared by every pair.
         window, var_floor: NCC window side (odd, px) and variance floor, as in :func:`kernels.ncc`.
         occlusion_tol: occlusion tolerance of the warp (m).
-        chunk_size, devices, vmap_size: as in :func:`batch_map`.
+        chunk_size, devices: as in :func:`batch_map`.
+        vmap_size: as in :func:`batch_map`; ``None`` means 1 on CPU devices (pairs one after the
+            other: vmapped, the pairs' 640×480 intermediates all live at once and ran 1.4× slower
+            than a loop of single-pair calls) and the whole share on other devices.
 
     Returns:
         :class:`Consistency` with (B, H1, W1) fields and the per-frame ``mean_ncc``.
@@ -469,6 +472,8 @@ def consistency(
     model_axis = 0 if np.ndim(models.floor_z) == 1 else None
     T_axis = 0 if T_laser1_laser2.wxyz_xyz.ndim == 2 else None
     rays1 = camera_rays(camera1)
+    if vmap_size is None and all(d.platform == "cpu" for d in _resolve_devices(devices)):
+        vmap_size = 1
     return batch_map(
         _consistency_item,
         images1, images2, models, T_laser1_laser2, camera1, camera2, rig, rays1,

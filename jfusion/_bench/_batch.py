@@ -3,11 +3,14 @@ jitted call, and against the reference tool run frame by frame.
 
 * ``batch consistency``: ray-cast + warp + 9×9 NCC of B frame pairs at 640×480 (the kernels
   suite's room: 16-wall model with occlusion, a different robot motion per frame), one
-  :func:`jfusion.batch.consistency` call, with every device's share vmapped and (full run only)
-  run as a ``lax.map`` (``vmap_size=1``), the faster one reported; against a loop of one jitted warp + NCC per pair, and
+  :func:`jfusion.batch.consistency` call, with its default grouping (on a CPU one pair after the
+  other, ``vmap_size=1``) and (full run only) every chunk vmapped, the faster one reported; against
+  a loop of one jitted warp + NCC per pair returning the same three fields, and
   against NumPy ray casting + ``cv2.remap`` + the OpenCV box-filter NCC per pair (OpenCV on one
-  thread). ``error`` = max |ΔNCC| between the batch and the loop (should be 0), and between the
-  batch and OpenCV over pixels whose whole window is valid in both.
+  thread). ``error`` = max |ΔNCC| between the batch and the loop over windows whose valid pixels
+  agree (the warp map compiled inside the batch's loop differs by float rounding, ~1e-4 px, which
+  can flip a pixel at the edge of the valid region; the notes count them), and between the batch
+  and OpenCV over pixels whose whole window is valid in both.
 * ``batch PL-ICP``: :func:`jfusion.batch.plicp_pairs` over B scan pairs (360 beams, the
   registration suite's scenes) in groups of ``vmap_size=8`` (full run: also the whole batch vmapped
   and a ``lax.map``, ``vmap_size=1``; the fastest reported) against a loop of the single-pair jitted call
@@ -63,30 +66,41 @@ def _consistency_rows(quick: bool) -> list[Row]:
     rays = jax.block_until_ready(camera_rays(cam))
 
     def run_batch(vmap_size):
-        return batch.consistency(j1, j2, model, Ts, camera1=cam, rig=rig, window=k, chunk_size=chunk, vmap_size=vmap_size).score
+        return batch.consistency(j1, j2, model, Ts, camera1=cam, rig=rig, window=k, chunk_size=chunk, vmap_size=vmap_size)
 
     timings, compile_s = {}, {}
-    for label, vs in (("vmap", None),) if quick else (("vmap", None), ("lax.map", 1)):
+    for label, vs in (("default", None),) if quick else (("default", None), ("vmap", chunk)):
         t0 = time.perf_counter()
         jax.block_until_ready(run_batch(vs))
         compile_s[label] = time.perf_counter() - t0
         timings[label] = time_ms(lambda vs=vs: run_batch(vs), repeats=reps, warmup=0) / n
     how = min(timings, key=timings.get)
     t_batch = timings[how]
-    got = np.asarray(run_batch(None if how == "vmap" else 1))
+    res = run_batch(None if how == "default" else chunk)
+    got, got_valid = np.asarray(res.score), np.asarray(res.valid)
 
     @jax.jit
     def one(a, b, T):
+        # the fields batch.consistency returns (it writes all three out)
         w = warp(b, model, cam, cam, rig, T, rays1=rays)
-        return ncc(a, w.warped, window=k, valid=w.valid).score
+        return w.warped, w.valid, ncc(a, w.warped, window=k, valid=w.valid).score
 
     Ti = [jax.tree.map(lambda v, i=i: v[i], Ts) for i in range(n)]
     jax.block_until_ready(one(j1[0], j2[0], Ti[0]))
     t_loop = time_ms(lambda: [one(j1[i], j2[i], Ti[i]) for i in range(n)], repeats=reps, warmup=0) / n
-    loop = np.stack([np.asarray(one(j1[i], j2[i], Ti[i])) for i in range(n)])
-    err_loop = float(np.max(np.abs(got - loop)))
+    outs = [one(j1[i], j2[i], Ti[i]) for i in range(n)]
+    loop, loop_valid = np.stack([np.asarray(o[2]) for o in outs]), np.stack([np.asarray(o[1]) for o in outs])
+    # compiled inside the batch's loop, the warp map differs from the single call's by float
+    # rounding (~1e-4 px), which can flip a pixel at the edge of the valid region: compare the
+    # scores whose whole window has the same valid pixels in both
+    box = np.ones((k, k), np.uint8)
+    same = np.stack([cv2.erode((got_valid[i] == loop_valid[i]).astype(np.uint8), box, borderType=cv2.BORDER_CONSTANT,
+                               borderValue=1) > 0 for i in range(n)])
+    err_loop = float(np.max(np.abs(got[same] - loop[same])))
     notes = f"{jax.device_count()} device(s), chunks of {chunk}; " + ", ".join(
-        f"{label} {timings[label]:.1f} ms/pair (compile {compile_s[label]:.1f} s)" for label in timings)
+        f"{label} {timings[label]:.1f} ms/pair (compile {compile_s[label]:.1f} s)" for label in timings) + (
+        f"; valid masks differ at {int(np.sum(got_valid != loop_valid))} of {got_valid.size} pixels, error over "
+        f"windows without such a pixel")
     rows = [Row(f"batch consistency (raycast+warp+NCC {k}x{k})", f"{n} pairs 640x480", t_batch,
                 "loop of the jitted single-pair call", t_loop, err_loop, notes=notes)]
 
@@ -110,7 +124,6 @@ def _consistency_rows(quick: bool) -> list[Row]:
         t_ref = (time.perf_counter() - t0) * 1e3 / n_ref
     finally:
         cv2.setNumThreads(threads)
-    box = np.ones((k, k), np.uint8)
     errs = []
     for i, (score, ok, valid) in enumerate(refs):
         full = cv2.erode((valid & (got[i] >= -1.0)).astype(np.uint8), box, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
