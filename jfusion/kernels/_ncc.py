@@ -11,7 +11,7 @@ they have. A window has **evidence** when n ≥ ``min_valid`` and both variances
 ``var_floor``; elsewhere the NCC is undefined (flat texture, too few pixels) and reported as "no
 evidence", which callers must not read as "inconsistent".
 
-Performance (640×480, 7×7, float32, 2-core CPU): ~0.9–1.3 ms per pair against 2.6–2.7 ms for
+Performance (640×480, 7×7, float32, 2-core CPU): ~0.5–1.1 ms per pair (the host's speed varies 2×) against 1.6–2.7 ms for
 OpenCV's ``sepFilter2D`` formulation. The two passes are separated by a fusion barrier (see
 :mod:`._fusion`); without it XLA fuses them into one k²-tap loop (17 ms). ``reduce_window`` passes
 cost ~1.7 ms, summed-area tables more and lose float32 precision. The images are shifted by a
