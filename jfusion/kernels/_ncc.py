@@ -231,11 +231,16 @@ def _score(
     materialised (a fusion barrier): consumers (thresholds, 3×3 counts) must not each recompute
     the horizontal pass, and in the CPU batch loop the barrier keeps the score a fusion of its own,
     which XLA runs on all threads, whereas fused into the loop's in-place update it ran on one
-    (640×480, 2 cores: 0.70 → 0.63 ms per pair for 7×7, 0.91 → 0.75 for 11×11)."""
+    (640×480, 2 cores: 0.70 → 0.63 ms per pair for 7×7, 0.91 → 0.75 for 11×11, before the row
+    alignment below)."""
     r = k // 2
     h, w = a.shape
     dtype = a.dtype
-    pad = ((r, r), (r, r))
+    # zero border of r pixels, and the padded rows widened to a multiple of 16 floats (64 bytes)
+    # so that the vertical pass's k row taps of a vector share one alignment: with rows of
+    # w + 2r = 646 floats, loads split across cache lines and the pass took 20 % longer
+    wp = -(-(w + 2 * r) // 16) * 16
+    pad = ((r, r), (r, wp - w - r))
     if m is None:
         # coarse means of every 16th pixel (both images in one reduction)
         lv = jnp.mean(jnp.stack([a[::16, ::16], b[::16, ::16]]), axis=(1, 2))
@@ -251,7 +256,7 @@ def _score(
     # vertical pass (contiguous rows) of all channels as one stacked array (one fused loop that
     # reads each padded image once), materialised; then the horizontal pass fused with the rest
     (cols,) = fusion_barrier(jnp.stack([_box_taps(c, 0, k) for c in chans]))
-    sums = [_box_taps(cols[i], 1, k) for i in range(len(chans))]
+    sums = [_box_taps(cols[i, :, : w + 2 * r], 1, k) for i in range(len(chans))]
     if m is None:
         # n = n_r n_c: 1/n as a product of two 1D factors, no per-pixel division
         nr, nc = _counts_1d(h, k, dtype), _counts_1d(w, k, dtype)
