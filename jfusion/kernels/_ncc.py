@@ -26,10 +26,12 @@ backends ``vmap`` vectorises as usual (``lax.platform_dependent``). Derivatives 
 ``vmap`` of them) go through the plain vectorised form (a ``custom_jvp``), so they are unchanged.
 :func:`ncc_batch` writes the same loop's scores into a donated output buffer: a fresh 79 MB batch
 output costs 19,201 page faults per call on a Linux CPU, a reused one ~2,500 (the temporaries).
-The loop is memory-bound: per 640×480 pair it moves ~21 MB (the five-channel intermediate, 6.2 MB
-written and read again, is most of it; writing it alone takes 0.25 ms of the 0.63 for 7×7), and
-tiling the pair into row bands to keep that intermediate in cache lost more to XLA's per-fusion
-overhead than it saved (tried: dynamic and static bands of 16–240 rows, 0–60 % slower).
+Most of a pair's time is the vertical pass (7×7, 640×480, 2 cores: 0.28 of ~0.53 ms; the
+horizontal pass and score 0.11, the inputs, level and pads 0.12). It is bound by loads in the core,
+not by memory traffic: it scales 1.9× from one core to two, row-aligning its input took it from
+0.39 to 0.28 ms, and tiling the pair into row bands that keep the five-channel intermediate in cache
+did not help (dynamic and static bands of 16–240 rows, 0–60 % slower). Each of the five sums is its
+own loop that reloads the k rows (XLA on a CPU does not fuse sibling outputs into one loop).
 
 Based on: J. P. Lewis, "Fast Normalized Cross-Correlation" (1995), box-filter form; OpenCV
 ``matchTemplate`` ``TM_CCOEFF_NORMED``.
