@@ -11,8 +11,8 @@ they have. A window has **evidence** when n ≥ ``min_valid`` and both variances
 ``var_floor``; elsewhere the NCC is undefined (flat texture, too few pixels) and reported as "no
 evidence", which callers must not read as "inconsistent".
 
-Performance (640×480, 7×7, float32, 2-core CPU): ~0.5–1.1 ms per pair (the host's speed varies 2×) against 1.6–2.7 ms for
-OpenCV's ``sepFilter2D`` formulation. The two passes are separated by a fusion barrier (see
+Performance (640×480, 7×7, float32, 2-core CPU): ~0.5–1.1 ms per pair (the host's speed varies
+2×) against 1.6–2.7 ms for OpenCV's ``sepFilter2D`` formulation. The two passes are separated by a fusion barrier (see
 :mod:`._fusion`); without it XLA fuses them into one k²-tap loop (17 ms). ``reduce_window`` passes
 cost ~1.7 ms, summed-area tables more and lose float32 precision. The images are shifted by a
 coarse mean (of every 16th pixel) before the sums so that float32 sums of squares keep their
@@ -240,7 +240,7 @@ def _score(
     dtype = a.dtype
     # zero border of r pixels, and the padded rows widened to a multiple of 16 floats (64 bytes)
     # so that the vertical pass's k row taps of a vector share one alignment: with rows of
-    # w + 2r = 646 floats, loads split across cache lines and the pass took 20 % longer
+    # w + 2r = 646 floats, loads split across cache lines (7×7 pass: 0.39 ms instead of 0.28)
     wp = -(-(w + 2 * r) // 16) * 16
     pad = ((r, r), (r, wp - w - r))
     if m is None:
@@ -255,8 +255,8 @@ def _score(
         b = jnp.where(m, b - _level(b, m), 0.0)
         ap, bp, mp = jnp.pad(a, pad), jnp.pad(b, pad), jnp.pad(m.astype(dtype), pad)
         chans = (ap, bp, ap * ap, bp * bp, ap * bp, mp)
-    # vertical pass (contiguous rows) of all channels as one stacked array (one fused loop that
-    # reads each padded image once), materialised; then the horizontal pass fused with the rest
+    # vertical pass (row taps) of all channels as one stacked array (one fusion, which XLA emits
+    # as one loop per channel), materialised; then the horizontal pass fused with the rest
     (cols,) = fusion_barrier(jnp.stack([_box_taps(c, 0, k) for c in chans]))
     sums = [_box_taps(cols[i, :, : w + 2 * r], 1, k) for i in range(len(chans))]
     if m is None:
