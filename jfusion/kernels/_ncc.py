@@ -290,8 +290,9 @@ def _plain(k: int, need: int, masked: bool):
 
 def _over_pairs(plain, out, args, in_batched):
     """The scores of a batch of pairs (``args`` batched on axis 0 where ``in_batched``). On a CPU,
-    pair i after pair i − 1, each written straight into row i of ``out`` (a loop carry, so a
-    donated ``out`` is written in place); on other backends ``vmap`` (``out`` only gives the shape)."""
+    pair i after pair i − 1, each pair's materialised score copied into row i of ``out`` (a loop
+    carry updated in place, so a donated ``out`` is reused); on other backends ``vmap`` (``out``
+    only gives the shape)."""
 
     def sequential(out, *args):
         def body(i, out):
