@@ -195,9 +195,17 @@ def test_vmap_rule_masks_mixed_axes_and_gradients():
         np.testing.assert_allclose(np.asarray(gv[i]), g, atol=1e-10)
 
 
+def _same_scores(got, want):
+    """Scores equal but for float rounding (on a CPU ``ncc_batch`` is compiled for 512-bit vectors,
+    which moves a few roundings), with the same evidence."""
+    got, want = np.asarray(got), np.asarray(want)
+    np.testing.assert_array_equal(got >= -1.0, want >= -1.0)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+
+
 def test_ncc_batch_equals_vmap_and_reuses_its_output():
-    """``ncc_batch`` gives ``vmap(ncc)``'s scores (plain and masked), and with ``out`` writes them into
-    that buffer (donated: the array passed is consumed)."""
+    """``ncc_batch`` gives ``vmap(ncc)``'s scores (plain and masked), with ``out`` writes them into
+    that buffer (donated: the array passed is consumed), and works inside a caller's ``jit``."""
     pairs = [_pair(s) for s in range(3)]
     A = jnp.asarray(np.stack([p[0] for p in pairs]))
     B = jnp.asarray(np.stack([p[1] for p in pairs]))
@@ -205,11 +213,14 @@ def test_ncc_batch_equals_vmap_and_reuses_its_output():
     vm = jax.vmap(lambda a, b: ncc(a, b, window=5).score)(A, B)
     vmm = jax.vmap(lambda a, b, m: ncc(a, b, window=5, valid=m).score)(A, B, M)
     first = ncc_batch(A, B, window=5).score
-    np.testing.assert_array_equal(np.asarray(first), np.asarray(vm))
+    _same_scores(first, vm)
     buf = jnp.full(A.shape, 7.0, A.dtype)
     again = ncc_batch(A, B, window=5, valid=M, out=buf).score
-    np.testing.assert_array_equal(np.asarray(again), np.asarray(vmm))
+    _same_scores(again, vmm)
     assert buf.is_deleted()  # its buffer now holds the scores
+    # nested in a jit (where compiler options cannot apply): the same loop as vmap's, bit for bit
+    nested = jax.jit(lambda a, b, m: ncc_batch(a, b, window=5, valid=m).score)(A, B, M)
+    np.testing.assert_array_equal(np.asarray(nested), np.asarray(vmm))
     with pytest.raises(ShapeError, match="out"):
         ncc_batch(A, B, window=5, out=jnp.zeros(A.shape[1:], A.dtype))
     with pytest.raises(DTypeError, match="out"):

@@ -26,6 +26,8 @@ backends ``vmap`` vectorises as usual (``lax.platform_dependent``). Derivatives 
 ``vmap`` of them) go through the plain vectorised form (a ``custom_jvp``), so they are unchanged.
 :func:`ncc_batch` writes the same loop's scores into a donated output buffer: a fresh 79 MB batch
 output costs 19,201 page faults per call on a Linux CPU, a reused one ~2,500 (the temporaries).
+Called at top level on a CPU it is compiled for 512-bit vectors (12 % faster on an AVX-512 CPU; the
+scores move by float rounding, ≤ 2.4e-7).
 Most of a pair's time is the vertical pass (7×7, 640×480, 2 cores: 0.28 of ~0.53 ms; the
 horizontal pass and score 0.11, the inputs, level and pads 0.12). It is bound by loads in the core,
 not by memory traffic: it scales 1.9× from one core to two, row-aligning its input took it from
@@ -164,11 +166,21 @@ def ncc(
     return NCCResult(score=score)
 
 
-@functools.partial(jax.jit, static_argnames=("window", "need"), donate_argnames=("out",))
-def _ncc_into(out, a, b, valid, var_floor, *, window: int, need: int):
+def _ncc_into_impl(out, a, b, valid, var_floor, *, window: int, need: int):
     masked = valid is not None
     args = (a, b, var_floor) + ((valid,) if masked else ())
     return _over_pairs(_plain(window, need, masked), out, args, (True, True, False) + ((True,) if masked else ()))
+
+
+_into_jit = functools.partial(jax.jit, static_argnames=("window", "need"), donate_argnames=("out",))
+_ncc_into = _into_jit(_ncc_into_impl)
+# XLA on a CPU asks LLVM for 256-bit vectors by default (LLVM's choice for general code on CPUs
+# whose clock drops under 512-bit instructions). The batch NCC is one long run of vector loads and
+# adds, and with 512-bit vectors an AVX-512 CPU takes 12 % less time for it (640×480, 2 cores,
+# interleaved A/B: 7×7 0.58 → 0.51 ms per pair, 11×11 0.79 → 0.69); CPUs without AVX-512 compile
+# the same code as before. Compiler options are for top-level calls only (jax raises for a nested
+# jit), so under a caller's trace and off the CPU :func:`ncc_batch` calls ``_ncc_into``.
+_ncc_into_cpu = _into_jit(_ncc_into_impl, compiler_options={"xla_cpu_prefer_vector_width": 512})
 
 
 def ncc_batch(
@@ -188,8 +200,11 @@ def ncc_batch(
     640×480, ~0.4 ms per pair). With ``out`` — an array of the scores' shape and dtype that the
     caller no longer needs, such as the previous call's ``score`` — the scores are written into
     its buffer (donated: ``out`` must not be used afterwards, nor be ``a``, ``b`` or ``valid``).
-    The pairs run one after the other, as under ``vmap`` on a CPU; the scores equal ``ncc``'s. For
-    derivatives use ``jax.vmap(ncc)`` (its gradients are the tested ones).
+    The pairs run one after the other, as under ``vmap`` on a CPU. Called at top level with CPU
+    arrays, the loop is compiled for 512-bit vectors (on an AVX-512 CPU 12 % faster; elsewhere
+    unchanged), so the scores equal ``ncc``'s but for float rounding (≤ 2.4e-7 measured); inside a
+    caller's ``jit`` (where compiler options do not apply) they equal ``vmap(ncc)``'s bit for bit.
+    For derivatives use ``jax.vmap(ncc)`` (its gradients are the tested ones).
 
     Args:
         a, b: (N, H, W) images.
@@ -220,9 +235,14 @@ def ncc_batch(
         if out.dtype != dtype:
             raise DTypeError(f"out: expected dtype {dtype}, got {out.dtype}")
     need = (window * window + 1) // 2 if min_valid is None else min_valid
-    score = _ncc_into(out, a, b, None if valid is None else valid.astype(bool), jnp.asarray(var_floor, dtype),
-                      window=window, need=need)
-    return NCCResult(score=score)
+    valid = None if valid is None else valid.astype(bool)
+    var_floor = jnp.asarray(var_floor, dtype)
+    if any(isinstance(x, jax.core.Tracer) for x in (a, b, valid, var_floor, out)):
+        into = _ncc_into
+    else:
+        platform = next(iter(a.devices())).platform if isinstance(a, jax.Array) else jax.default_backend()
+        into = _ncc_into_cpu if platform == "cpu" else _ncc_into
+    return NCCResult(score=into(out, a, b, valid, var_floor, window=window, need=need))
 
 
 def _score(
