@@ -2,6 +2,8 @@
 
 import dataclasses
 import json
+import os
+import stat
 import struct
 
 import cv2
@@ -332,6 +334,21 @@ def test_atomic_write_keeps_old_file_on_crash(tmp_path):
     assert target.read_bytes() == b"new\n"
     with pytest.raises(InputError, match="does not exist"):
         write_json(tmp_path / "no" / "dir.json", {})
+
+
+def test_atomic_write_gives_open_permissions(tmp_path):
+    """A new file gets 0o666 less the umask (not mkstemp's 0o600); a replaced file keeps its mode."""
+    old_mask = os.umask(0o027)
+    try:
+        write_json(tmp_path / "new.json", {"a": 1})
+        assert stat.S_IMODE((tmp_path / "new.json").stat().st_mode) == 0o640
+    finally:
+        os.umask(old_mask)
+    kept = tmp_path / "kept.json"
+    kept.write_text("{}\n")
+    kept.chmod(0o604)
+    write_json(kept, {"b": 2})
+    assert stat.S_IMODE(kept.stat().st_mode) == 0o604 and read_json(kept) == {"b": 2}
 
 
 def test_write_figure(tmp_path):

@@ -4,7 +4,9 @@ Every writer in :mod:`jfusion.io` goes through :func:`atomic_write` or :func:`at
 is written to a temporary file in the destination's own folder (same file system), flushed and
 ``fsync``-ed, then moved over the destination with :func:`os.replace`, which is atomic on POSIX and
 Windows. A crash or an exception half-way leaves the previous file (or no file) in place, never a
-truncated one; the temporary file is removed on failure.
+truncated one; the temporary file is removed on failure. The result gets the permissions a plain
+``open(path, "w")`` would give it: those of the file it replaces, else 0o666 less the umask
+(``mkstemp`` creates its files 0o600).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import json
 import math
 import os
 import pathlib
+import stat
 import tempfile
 from collections.abc import Iterator, Mapping
 from typing import IO, Any
@@ -32,6 +35,16 @@ def _temp_in(path: pathlib.Path) -> pathlib.Path:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
     os.close(fd)
     return pathlib.Path(tmp)
+
+
+def _mode_for(dest: pathlib.Path) -> int:
+    """Permission bits for ``dest``: its current ones if it exists, else 0o666 & ~umask."""
+    try:
+        return stat.S_IMODE(os.stat(dest).st_mode)
+    except FileNotFoundError:
+        mask = os.umask(0o022)  # read the umask (the only portable way is to set it) and restore it
+        os.umask(mask)
+        return 0o666 & ~mask
 
 
 @contextlib.contextmanager
@@ -52,6 +65,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[pathlib.Path]:
         yield tmp
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
+        os.chmod(tmp, _mode_for(dest))
         os.replace(tmp, dest)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
