@@ -233,6 +233,16 @@ def test_ncc_batch_equals_vmap_and_reuses_its_output():
         ncc_batch(A, B, window=4)
 
 
+def test_top_level_ncc_equals_the_traced_one():
+    """A top-level call (on a CPU the 512-bit build) and the same NCC traced into a caller's jit give
+    the same scores but for rounding, plain and masked."""
+    a, b = (jnp.asarray(x) for x in _pair(4))
+    m = jnp.asarray(np.random.default_rng(5).random(a.shape) > 0.2)
+    _same_scores(ncc(a, b, window=5).score, jax.jit(lambda x, y: ncc(x, y, window=5).score)(a, b))
+    _same_scores(ncc(a, b, window=5, valid=m).score,
+                 jax.jit(lambda x, y, v: ncc(x, y, window=5, valid=v).score)(a, b, m))
+
+
 def test_bad_inputs_raise():
     a, b = _pair(0)
     with pytest.raises(InputError, match="window"):

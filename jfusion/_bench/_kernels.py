@@ -2,7 +2,8 @@
 
 Rows (float32 throughout, OpenCV pinned to one thread as a plain user call would run it beside XLA):
 
-* ``ncc WxW`` single pair and ``ncc WxW batch64`` (lax.map, vmap and ``ncc_batch`` into the
+* ``ncc WxW`` single pair (a top-level ``ncc`` call; the notes give the same NCC inside a caller's
+  jit, where the 512-bit CPU build cannot apply) and ``ncc WxW batch64`` (lax.map, vmap and ``ncc_batch`` into the
   previous call's output measured, the fastest reported) against the
   OpenCV box-filter NCC (``cv2.sepFilter2D`` sums + cv2 arithmetic), error = max |ΔNCC| where both
   have evidence (same zero-border window statistics);
@@ -94,9 +95,13 @@ def _ncc_rows(quick: bool) -> list[Row]:
     rows = []
     for k in (7, 11):
         ref = _CvNCC(k)
-        single = jax.jit(lambda x, y, k=k: ncc(x, y, window=k).score)
+        # the call a notebook makes (top level: on a CPU the 512-bit build), and the same NCC
+        # traced into a caller's jit (XLA's default build)
+        single = lambda x, y, k=k: ncc(x, y, window=k).score  # noqa: E731
+        in_jit = jax.jit(single)
         # sub-millisecond calls: the median of at least 0.3 s of calls each, not of a 10-30 ms burst
         t_j = time_ms(lambda: single(ja, jb), repeats=reps, warmup=2, min_time_s=0.3)
+        t_jit = time_ms(lambda: in_jit(ja, jb), repeats=reps, warmup=2, min_time_s=0.3)
         t_c = time_ms(lambda: ref(a, b), repeats=reps, warmup=2, min_time_s=0.3)
         ours = np.asarray(single(ja, jb))
         cv, ok = ref(a, b)
@@ -104,7 +109,8 @@ def _ncc_rows(quick: bool) -> list[Row]:
         err = float(np.max(np.abs(ours[both] - cv[both])))
         agree = float(np.mean(ok == (ours >= -1.0)))
         rows.append(Row(f"ncc {k}x{k}", f"{W}x{H}", t_j, "OpenCV sepFilter2D box-filter NCC", t_c, err,
-                        notes=f"evidence masks agree on {agree:.4%} of pixels"))
+                        notes=f"top-level ncc(); inside a caller's jit {t_jit:.3f} ms; evidence masks agree "
+                              f"on {agree:.4%} of pixels"))
 
         by_map = jax.jit(lambda X, Y, k=k: lax.map(lambda xy: ncc(xy[0], xy[1], window=k).score, (X, Y)))
         by_vmap = jax.jit(lambda X, Y, k=k: jax.vmap(lambda x, y: ncc(x, y, window=k).score)(X, Y))

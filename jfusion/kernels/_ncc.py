@@ -26,8 +26,8 @@ backends ``vmap`` vectorises as usual (``lax.platform_dependent``). Derivatives 
 ``vmap`` of them) go through the plain vectorised form (a ``custom_jvp``), so they are unchanged.
 :func:`ncc_batch` writes the same loop's scores into a donated output buffer: a fresh 79 MB batch
 output costs 19,201 page faults per call on a Linux CPU, a reused one ~2,500 (the temporaries).
-Called at top level on a CPU it is compiled for 512-bit vectors (12 % faster on an AVX-512 CPU; the
-scores move by float rounding, ≤ 2.4e-7).
+Called at top level on a CPU, :func:`ncc` and :func:`ncc_batch` run builds for 512-bit vectors
+(12–15 % faster on an AVX-512 CPU; the scores move by float rounding, ≤ 2.4e-7).
 Most of a pair's time is the vertical pass (7×7, 640×480, 2 cores: 0.28 of ~0.53 ms; the
 horizontal pass and score 0.11, the inputs, level and pads 0.12). It is bound by loads in the core,
 not by memory traffic: it scales 1.9× from one core to two, row-aligning its input took it from
@@ -121,7 +121,24 @@ def _check(a, b, window, valid, min_valid, *, batch: bool = False):
     return a.astype(dtype), b.astype(dtype)
 
 
-@functools.partial(jax.jit, static_argnames=("window", "min_valid"))
+# XLA on a CPU asks LLVM for 256-bit vectors by default (LLVM's choice for general code on CPUs
+# whose clock drops under 512-bit instructions). The NCC is one long run of vector loads and adds,
+# and with 512-bit vectors an AVX-512 CPU takes 12–15 % less time for it (640×480, 2 cores,
+# interleaved A/B: single pair 7×7 0.57 → 0.51 ms, 11×11 0.75 → 0.65; batch 7×7 0.58 → 0.51 ms per
+# pair, 11×11 0.79 → 0.69); CPUs without AVX-512 compile the same code as before.
+_CPU_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+
+
+def _top_level_cpu(*args) -> bool:
+    """Whether a call with these arguments can use the ``_CPU_OPTIONS`` build: not under a trace
+    (jax refuses compiler options on a nested jit) and on a CPU device."""
+    if any(isinstance(x, jax.core.Tracer) for x in args):
+        return False
+    a = args[0]
+    platform = next(iter(a.devices())).platform if isinstance(a, jax.Array) else jax.default_backend()
+    return platform == "cpu"
+
+
 def ncc(
     a: Float[Array, "h w"],
     b: Float[Array, "h w"],
@@ -145,6 +162,10 @@ def ncc(
             [0, 1] (σ = 0.01, i.e. 2.5 grey levels of 255); scale it with the square of your range.
         min_valid: fewest valid pixels a window needs for evidence; default ⌈k²/2⌉.
 
+    Called at top level with CPU arrays, it runs a build for 512-bit vectors (on an AVX-512 CPU
+    12–15 % faster, elsewhere unchanged; the scores move by float rounding, ≤ 2.4e-7); inside a
+    caller's ``jit``, ``vmap`` or ``grad`` it is traced into the caller's program as usual.
+
     Returns:
         :class:`NCCResult` with (H, W) ``score``, ``ncc`` and ``evidence``.
 
@@ -156,6 +177,11 @@ def ncc(
         >>> res = ncc(image1, warped2, valid=warp_valid)
         >>> inconsistent = res.evidence & (res.ncc < 0.5)
     """
+    fn = _ncc_cpu if _top_level_cpu(a, b, valid, var_floor) else _ncc_jit
+    return fn(a, b, window=window, valid=valid, var_floor=var_floor, min_valid=min_valid)
+
+
+def _ncc_impl(a, b, *, window: int, valid, var_floor, min_valid: int | None) -> NCCResult:
     a, b = _check(a, b, window, valid, min_valid)
     need = (window * window + 1) // 2 if min_valid is None else min_valid
     var_floor = jnp.asarray(var_floor, a.dtype)
@@ -166,6 +192,10 @@ def ncc(
     return NCCResult(score=score)
 
 
+_ncc_jit = jax.jit(_ncc_impl, static_argnames=("window", "min_valid"))
+_ncc_cpu = jax.jit(_ncc_impl, static_argnames=("window", "min_valid"), compiler_options=_CPU_OPTIONS)
+
+
 def _ncc_into_impl(out, a, b, valid, var_floor, *, window: int, need: int):
     masked = valid is not None
     args = (a, b, var_floor) + ((valid,) if masked else ())
@@ -174,13 +204,7 @@ def _ncc_into_impl(out, a, b, valid, var_floor, *, window: int, need: int):
 
 _into_jit = functools.partial(jax.jit, static_argnames=("window", "need"), donate_argnames=("out",))
 _ncc_into = _into_jit(_ncc_into_impl)
-# XLA on a CPU asks LLVM for 256-bit vectors by default (LLVM's choice for general code on CPUs
-# whose clock drops under 512-bit instructions). The batch NCC is one long run of vector loads and
-# adds, and with 512-bit vectors an AVX-512 CPU takes 12 % less time for it (640×480, 2 cores,
-# interleaved A/B: 7×7 0.58 → 0.51 ms per pair, 11×11 0.79 → 0.69); CPUs without AVX-512 compile
-# the same code as before. Compiler options are for top-level calls only (jax raises for a nested
-# jit), so under a caller's trace and off the CPU :func:`ncc_batch` calls ``_ncc_into``.
-_ncc_into_cpu = _into_jit(_ncc_into_impl, compiler_options={"xla_cpu_prefer_vector_width": 512})
+_ncc_into_cpu = _into_jit(_ncc_into_impl, compiler_options=_CPU_OPTIONS)
 
 
 def ncc_batch(
@@ -201,10 +225,10 @@ def ncc_batch(
     caller no longer needs, such as the previous call's ``score`` — the scores are written into
     its buffer (donated: ``out`` must not be used afterwards, nor be ``a``, ``b`` or ``valid``).
     The pairs run one after the other, as under ``vmap`` on a CPU. Called at top level with CPU
-    arrays, the loop is compiled for 512-bit vectors (on an AVX-512 CPU 12 % faster; elsewhere
-    unchanged), so the scores equal ``ncc``'s but for float rounding (≤ 2.4e-7 measured); inside a
-    caller's ``jit`` (where compiler options do not apply) they equal ``vmap(ncc)``'s bit for bit.
-    For derivatives use ``jax.vmap(ncc)`` (its gradients are the tested ones).
+    arrays, the loop is compiled for 512-bit vectors like a top-level :func:`ncc`, so the scores
+    equal ``vmap(ncc)``'s but for float rounding (≤ 2.4e-7 measured); inside a caller's ``jit``
+    (where compiler options do not apply) they equal them bit for bit. For derivatives use
+    ``jax.vmap(ncc)`` (its gradients are the tested ones).
 
     Args:
         a, b: (N, H, W) images.
@@ -237,11 +261,7 @@ def ncc_batch(
     need = (window * window + 1) // 2 if min_valid is None else min_valid
     valid = None if valid is None else valid.astype(bool)
     var_floor = jnp.asarray(var_floor, dtype)
-    if any(isinstance(x, jax.core.Tracer) for x in (a, b, valid, var_floor, out)):
-        into = _ncc_into
-    else:
-        platform = next(iter(a.devices())).platform if isinstance(a, jax.Array) else jax.default_backend()
-        into = _ncc_into_cpu if platform == "cpu" else _ncc_into
+    into = _ncc_into_cpu if _top_level_cpu(a, b, valid, var_floor, out) else _ncc_into
     return NCCResult(score=into(out, a, b, valid, var_floor, window=window, need=need))
 
 
