@@ -196,8 +196,8 @@ def test_vmap_rule_masks_mixed_axes_and_gradients():
 
 
 def _same_scores(got, want):
-    """Scores equal but for float rounding (on a CPU ``ncc_batch`` is compiled for 512-bit vectors,
-    which moves a few roundings), with the same evidence."""
+    """Scores equal but for float rounding (on a CPU top-level ``ncc`` and ``ncc_batch`` calls run
+    builds for 512-bit vectors, which move a few roundings), with the same evidence."""
     got, want = np.asarray(got), np.asarray(want)
     np.testing.assert_array_equal(got >= -1.0, want >= -1.0)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
@@ -241,6 +241,11 @@ def test_top_level_ncc_equals_the_traced_one():
     _same_scores(ncc(a, b, window=5).score, jax.jit(lambda x, y: ncc(x, y, window=5).score)(a, b))
     _same_scores(ncc(a, b, window=5, valid=m).score,
                  jax.jit(lambda x, y, v: ncc(x, y, window=5, valid=v).score)(a, b, m))
+    # constants closed over by a caller's jit: concrete arguments, but a nested call all the same
+    # (XLA folds the constants, so the roundings differ from a call with arguments)
+    want = ncc(a, b, window=5).score
+    _same_scores(jax.jit(lambda: ncc(a, b, window=5).score)(), want)
+    _same_scores(jax.jit(lambda: ncc_batch(a[None], b[None], window=5).score)()[0], want)
 
 
 def test_bad_inputs_raise():

@@ -128,10 +128,20 @@ def _check(a, b, window, valid, min_valid, *, batch: bool = False):
 # pair, 11×11 0.79 → 0.69); CPUs without AVX-512 compile the same code as before.
 _CPU_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 
+# jax has no public test for "not under any trace"; should its private one move, every call takes
+# the plain build (slower on an AVX-512 CPU, never wrong)
+try:
+    from jax._src.core import trace_state_clean as _trace_state_clean
+except ImportError:
+    _trace_state_clean = None
+
 
 def _top_level_cpu(*args) -> bool:
     """Whether a call with these arguments can use the ``_CPU_OPTIONS`` build: not under a trace
-    (jax refuses compiler options on a nested jit) and on a CPU device."""
+    (jax refuses compiler options on a nested jit, even when every argument is a closed-over
+    constant) and on a CPU device."""
+    if _trace_state_clean is None or not _trace_state_clean():
+        return False
     if any(isinstance(x, jax.core.Tracer) for x in args):
         return False
     a = args[0]
