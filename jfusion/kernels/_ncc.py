@@ -27,7 +27,8 @@ backends ``vmap`` vectorises as usual (``lax.platform_dependent``). Derivatives 
 :func:`ncc_batch` writes the same loop's scores into a donated output buffer: a fresh 79 MB batch
 output costs 19,201 page faults per call on a Linux CPU, a reused one ~2,500 (the temporaries).
 Called at top level on a CPU, :func:`ncc` and :func:`ncc_batch` run builds for 512-bit vectors
-(12–15 % faster on an AVX-512 CPU; the scores move by float rounding, ≤ 2.4e-7).
+(:mod:`jfusion._vector_width`: 12–15 % faster on an AVX-512 CPU; the scores move by float
+rounding, ≤ 2.4e-7).
 Most of a pair's time is the vertical pass (7×7, 640×480, 2 cores: 0.28 of ~0.53 ms; the
 horizontal pass and score 0.11, the inputs, level and pads 0.12). It is bound by loads in the core,
 not by memory traffic: it scales 1.9× from one core to two, row-aligning its input took it from
@@ -49,6 +50,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float
 
+from .._vector_width import dual_jit
 from ..errors import DTypeError, InputError, ShapeError
 from ._fusion import fusion_barrier
 from ._sample import _float_image
@@ -121,34 +123,6 @@ def _check(a, b, window, valid, min_valid, *, batch: bool = False):
     return a.astype(dtype), b.astype(dtype)
 
 
-# XLA on a CPU asks LLVM for 256-bit vectors by default (LLVM's choice for general code on CPUs
-# whose clock drops under 512-bit instructions). The NCC is one long run of vector loads and adds,
-# and with 512-bit vectors an AVX-512 CPU takes 12–15 % less time for it (640×480, 2 cores,
-# interleaved A/B: single pair 7×7 0.57 → 0.51 ms, 11×11 0.75 → 0.65; batch 7×7 0.58 → 0.51 ms per
-# pair, 11×11 0.79 → 0.69); CPUs without AVX-512 compile the same code as before.
-_CPU_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
-
-# jax has no public test for "not under any trace"; should its private one move, every call takes
-# the plain build (slower on an AVX-512 CPU, never wrong)
-try:
-    from jax._src.core import trace_state_clean as _trace_state_clean
-except ImportError:
-    _trace_state_clean = None
-
-
-def _top_level_cpu(*args) -> bool:
-    """Whether a call with these arguments can use the ``_CPU_OPTIONS`` build: not under a trace
-    (jax refuses compiler options on a nested jit, even when every argument is a closed-over
-    constant) and on a CPU device."""
-    if _trace_state_clean is None or not _trace_state_clean():
-        return False
-    if any(isinstance(x, jax.core.Tracer) for x in args):
-        return False
-    a = args[0]
-    platform = next(iter(a.devices())).platform if isinstance(a, jax.Array) else jax.default_backend()
-    return platform == "cpu"
-
-
 def ncc(
     a: Float[Array, "h w"],
     b: Float[Array, "h w"],
@@ -187,8 +161,7 @@ def ncc(
         >>> res = ncc(image1, warped2, valid=warp_valid)
         >>> inconsistent = res.evidence & (res.ncc < 0.5)
     """
-    fn = _ncc_cpu if _top_level_cpu(a, b, valid, var_floor) else _ncc_jit
-    return fn(a, b, window=window, valid=valid, var_floor=var_floor, min_valid=min_valid)
+    return _ncc_jit(a, b, window=window, valid=valid, var_floor=var_floor, min_valid=min_valid)
 
 
 def _ncc_impl(a, b, *, window: int, valid, var_floor, min_valid: int | None) -> NCCResult:
@@ -202,8 +175,7 @@ def _ncc_impl(a, b, *, window: int, valid, var_floor, min_valid: int | None) -> 
     return NCCResult(score=score)
 
 
-_ncc_jit = jax.jit(_ncc_impl, static_argnames=("window", "min_valid"))
-_ncc_cpu = jax.jit(_ncc_impl, static_argnames=("window", "min_valid"), compiler_options=_CPU_OPTIONS)
+_ncc_jit = dual_jit(_ncc_impl, static_argnames=("window", "min_valid"))
 
 
 def _ncc_into_impl(out, a, b, valid, var_floor, *, window: int, need: int):
@@ -212,9 +184,7 @@ def _ncc_into_impl(out, a, b, valid, var_floor, *, window: int, need: int):
     return _over_pairs(_plain(window, need, masked), out, args, (True, True, False) + ((True,) if masked else ()))
 
 
-_into_jit = functools.partial(jax.jit, static_argnames=("window", "need"), donate_argnames=("out",))
-_ncc_into = _into_jit(_ncc_into_impl)
-_ncc_into_cpu = _into_jit(_ncc_into_impl, compiler_options=_CPU_OPTIONS)
+_ncc_into = dual_jit(_ncc_into_impl, static_argnames=("window", "need"), donate_argnames=("out",))
 
 
 def ncc_batch(
@@ -271,8 +241,7 @@ def ncc_batch(
     need = (window * window + 1) // 2 if min_valid is None else min_valid
     valid = None if valid is None else valid.astype(bool)
     var_floor = jnp.asarray(var_floor, dtype)
-    into = _ncc_into_cpu if _top_level_cpu(a, b, valid, var_floor, out) else _ncc_into
-    return NCCResult(score=into(out, a, b, valid, var_floor, window=window, need=need))
+    return NCCResult(score=_ncc_into(out, a, b, valid, var_floor, window=window, need=need))
 
 
 def _score(
