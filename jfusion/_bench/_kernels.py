@@ -3,8 +3,8 @@
 Rows (float32 throughout, OpenCV pinned to one thread as a plain user call would run it beside XLA):
 
 * ``ncc WxW`` single pair (a top-level ``ncc`` call; the notes give the same NCC inside a caller's
-  jit, where the 512-bit CPU build cannot apply) and ``ncc WxW batch64`` (lax.map, vmap and ``ncc_batch`` into the
-  previous call's output measured, the fastest reported) against the
+  jit, where the 512-bit CPU build cannot apply) and ``ncc WxW batch64`` (lax.map, vmap and
+  ``ncc_batch`` into the previous call's output measured, the fastest reported) against the
   OpenCV box-filter NCC (``cv2.sepFilter2D`` sums + cv2 arithmetic), error = max |ΔNCC| where both
   have evidence (same zero-border window statistics);
 * ``warp only`` (same per-pixel map) against ``cv2.remap``;

@@ -5,8 +5,7 @@ is written to a temporary file in the destination's own folder (same file system
 ``fsync``-ed, then moved over the destination with :func:`os.replace`, which is atomic on POSIX and
 Windows. A crash or an exception half-way leaves the previous file (or no file) in place, never a
 truncated one; the temporary file is removed on failure. The result gets the permissions a plain
-``open(path, "w")`` would give it: those of the file it replaces, else 0o666 less the umask
-(``mkstemp`` creates its files 0o600).
+``open(path, "w")`` would give it: those of the file it replaces, else 0o666 less the umask.
 """
 
 from __future__ import annotations
@@ -17,8 +16,8 @@ import json
 import math
 import os
 import pathlib
+import secrets
 import stat
-import tempfile
 from collections.abc import Iterator, Mapping
 from typing import IO, Any
 
@@ -31,20 +30,17 @@ __all__ = ["atomic_write", "atomic_path", "to_jsonable", "write_json", "read_jso
 
 def _temp_in(path: pathlib.Path) -> pathlib.Path:
     """Create an empty temporary file next to ``path`` that keeps its suffix (tools such as
-    ``cv2.FileStorage`` and ``cv2.imwrite`` pick the format from the suffix)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
-    return pathlib.Path(tmp)
-
-
-def _mode_for(dest: pathlib.Path) -> int:
-    """Permission bits for ``dest``: its current ones if it exists, else 0o666 & ~umask."""
-    try:
-        return stat.S_IMODE(os.stat(dest).st_mode)
-    except FileNotFoundError:
-        mask = os.umask(0o022)  # read the umask (the only portable way is to set it) and restore it
-        os.umask(mask)
-        return 0o666 & ~mask
+    ``cv2.FileStorage`` and ``cv2.imwrite`` pick the format from the suffix). It is created with
+    mode 0o666, so the kernel applies the umask as for ``open()`` (``mkstemp`` would give 0o600,
+    and reading the umask means setting it, process-wide)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
+    while True:
+        tmp = path.parent / f".{path.stem}.{secrets.token_hex(4)}.tmp{path.suffix}"
+        try:
+            os.close(os.open(tmp, flags, 0o666))
+            return tmp
+        except FileExistsError:
+            continue
 
 
 @contextlib.contextmanager
@@ -65,7 +61,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[pathlib.Path]:
         yield tmp
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
-        os.chmod(tmp, _mode_for(dest))
+        with contextlib.suppress(FileNotFoundError):  # a file replaced keeps its permissions
+            os.chmod(tmp, stat.S_IMODE(os.stat(dest).st_mode))
         os.replace(tmp, dest)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
